@@ -71,8 +71,12 @@ class TanhGaussianPolicy(nn.Module):
     """π(a|s): a Gaussian in pre-tanh space squashed by tanh and scaled to the action bounds."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256),
-                 action_low: Sequence[float] | None = None, action_high: Sequence[float] | None = None) -> None:
+                 action_low: Sequence[float] | None = None, action_high: Sequence[float] | None = None,
+                 squash_eps: float = 0.0) -> None:
         super().__init__()
+        # 0 = the exact tanh Jacobian; SB3 adds 1e-6 inside the log, which caps the entropy
+        # penalty of saturated actions at log(1e-6) per dimension (SAC uses SB3's value).
+        self.squash_eps = float(squash_eps)
         self.trunk = mlp(obs_dim, 2 * act_dim, hidden)  # outputs mean | log_std
         low = torch.as_tensor(action_low if action_low is not None else [-1.0] * act_dim, dtype=torch.float32)
         high = torch.as_tensor(action_high if action_high is not None else [1.0] * act_dim, dtype=torch.float32)
@@ -93,10 +97,13 @@ class TanhGaussianPolicy(nn.Module):
         a = torch.tanh(u)
         logp = None
         if with_log_prob:
-            # Gaussian log-density of u minus log|det da/du| of tanh; the stable form
-            # log(1 − tanh(u)²) = 2·(log 2 − u − softplus(−2u)).
+            # Gaussian log-density of u minus log|det da/du| of tanh; exactly, the stable form
+            # log(1 − tanh(u)²) = 2·(log 2 − u − softplus(−2u)), else log(1 − tanh(u)² + ε).
             z = (u - mean) / log_std.exp()
             gauss = -0.5 * z.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-            squash = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+            if self.squash_eps:
+                squash = torch.log(1.0 - a.pow(2) + self.squash_eps)
+            else:
+                squash = 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
             logp = (gauss - squash).sum(-1) - torch.log(self.action_scale).sum()
         return a * self.action_scale + self.action_bias, logp

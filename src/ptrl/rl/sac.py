@@ -3,10 +3,12 @@
 Used to make D4RL-style datasets (`ptrl collect`) and, later, by PEBBLE (its rewards may come from
 the replay buffer after relabelling instead of from the environment).
 
-Speed on a CPU comes from fewer Python/kernel calls per update, not from threads:
-twin critics are one batched ensemble (`EnsembleCritic`), the actor loss reads the critic through
-detached weights, and critic, actor and temperature losses share one backward pass and one Adam
-(Adam is per-parameter, so one optimiser over all parameters equals three with the same lr).
+Each update follows Stable-Baselines3's order, the yardstick of ../shared/datasets: the critic
+step first, then the actor loss on the *updated* critic, together with the temperature loss (α for
+both targets is read before its step, as SB3 does). Speed on a CPU comes from fewer Python/kernel
+calls per update, not from threads: twin critics are one batched ensemble (`EnsembleCritic`), the
+actor loss reads the critic through detached weights, and one Adam holds every parameter (Adam is
+per-parameter and skips parameters without a gradient, so this equals SB3's three optimisers).
 Use one torch thread per process (`torch.set_num_threads(1)`).
 """
 from __future__ import annotations
@@ -46,6 +48,7 @@ class SACConfig:
     buffer_size: int = 1_000_000
     update_every: int = 1            # env steps between update blocks (SB3 train_freq)
     updates_per_block: int = 1       # gradient steps per block (SB3 gradient_steps); ratio 1:1
+    squash_eps: float = 1e-6         # SB3's ε in log(1 − tanh(u)² + ε); 0 = the exact Jacobian
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
@@ -66,7 +69,8 @@ class SAC:
         self.config = cfg = config or SACConfig()
         self.obs_dim, self.act_dim = obs_dim, act_dim
         torch.manual_seed(seed)  # parameter init only; sampling uses self.generator
-        self.actor = TanhGaussianPolicy(obs_dim, act_dim, cfg.hidden, action_low, action_high)
+        self.actor = TanhGaussianPolicy(obs_dim, act_dim, cfg.hidden, action_low, action_high,
+                                        squash_eps=cfg.squash_eps)
         self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.num_critics)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.nn.Parameter(torch.tensor(float(np.log(cfg.init_alpha))))
@@ -103,14 +107,17 @@ class SAC:
             next_act, next_logp = self.actor(next_obs, generator=self.generator)
             next_q = self.critic_target(next_obs, next_act).min(0).values - alpha * next_logp  # (B,)
             target = rew + cfg.gamma * (1.0 - done) * next_q  # (B,)
+        pi_act, logp = self.actor(obs, generator=self.generator)  # (B, da), (B,)
         q = self.critic(obs, act)  # (E, B)
         critic_loss = 0.5 * (q - target).pow(2).mean(1).sum()  # SB3: ½ Σ_e MSE_e
-        pi_act, logp = self.actor(obs, generator=self.generator)
-        q_pi = self.critic(obs, pi_act, detach=True).min(0).values  # no critic gradients from the actor loss
+        self.optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.optimizer.step()  # critic only: the other parameters have no gradient
+        q_pi = self.critic(obs, pi_act, detach=True).min(0).values  # updated critic, no critic gradients
         actor_loss = (alpha * logp - q_pi).mean()
         alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
         self.optimizer.zero_grad(set_to_none=True)
-        (critic_loss + actor_loss + alpha_loss).backward()
+        (actor_loss + alpha_loss).backward()
         self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._critic_params, cfg.tau)
