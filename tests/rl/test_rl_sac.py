@@ -58,6 +58,72 @@ def test_tanh_gaussian_log_prob_matches_change_of_variables():
     assert ((a >= torch.tensor([-2.0, 0.0])) & (a <= torch.tensor([2.0, 1.0]))).all()
 
 
+def test_sb3_log_prob_epsilon():
+    """squash_eps > 0 is SB3's form: log N(u) − Σ log(1 − tanh(u)² + ε), bounded for saturated actions."""
+    torch.manual_seed(0)
+    pol = TanhGaussianPolicy(3, 2, hidden=(16,), squash_eps=1e-6)
+    with torch.no_grad():
+        pol.trunk[-1].bias[:2] = 30.0  # saturate: tanh(u) rounds to 1 in float32
+    obs = torch.randn(4, 3)
+    a, logp = pol(obs, generator=torch.Generator().manual_seed(1))
+    mean, log_std = pol.trunk(obs).chunk(2, -1)
+    u = mean + log_std.clamp(-20, 2).exp() * torch.randn(mean.shape, generator=torch.Generator().manual_seed(1))
+    base = torch.distributions.Normal(mean, log_std.clamp(-20, 2).exp()).log_prob(u).sum(-1)
+    torch.testing.assert_close(logp, base - torch.log(1 - torch.tanh(u).pow(2) + 1e-6).sum(-1))
+    assert (a == 1).all() and torch.isfinite(logp).all()
+
+
+def _sb3_style_update(ag: SAC, opts: dict, batch: dict) -> None:
+    """Stable-Baselines3's SAC.train step, written out: three Adams; α, then critic, then actor."""
+    cfg = ag.config
+    alpha = ag.log_alpha.detach().exp()
+    with torch.no_grad():
+        next_act, next_logp = ag.actor(batch["next_obs"], generator=ag.generator)
+        next_q = ag.critic_target(batch["next_obs"], next_act).min(0).values - alpha * next_logp
+        target = batch["rew"] + cfg.gamma * (1 - batch["done"]) * next_q
+    pi_act, logp = ag.actor(batch["obs"], generator=ag.generator)
+    alpha_loss = -(ag.log_alpha * (logp + ag.target_entropy).detach()).mean()
+    opts["alpha"].zero_grad()
+    alpha_loss.backward()
+    opts["alpha"].step()
+    q = ag.critic(batch["obs"], batch["act"])
+    critic_loss = 0.5 * sum(torch.nn.functional.mse_loss(q[e], target) for e in range(q.shape[0]))
+    opts["critic"].zero_grad()
+    critic_loss.backward()
+    opts["critic"].step()
+    actor_loss = (alpha * logp - ag.critic(batch["obs"], pi_act).min(0).values).mean()
+    opts["actor"].zero_grad()
+    actor_loss.backward()
+    opts["actor"].step()
+    with torch.no_grad():
+        for p, tp in zip(ag.critic.parameters(), ag.critic_target.parameters()):
+            tp.mul_(1 - cfg.tau).add_(cfg.tau * p)
+
+
+def test_update_equals_sb3_three_optimiser_order():
+    """One Adam and two backward passes give SB3's parameters: the actor sees the updated critic."""
+    import copy
+
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(4, 2, 500)
+    for _ in range(500):
+        buf.add(rng.normal(size=4), rng.uniform(-1, 1, 2), rng.normal(), rng.normal(size=4), rng.random() < 0.1, False)
+    ours = SAC(4, 2, SACConfig(hidden=(16, 16), batch_size=32, lr=1e-2), seed=3)
+    ref = copy.deepcopy(ours)
+    lr = ref.config.lr
+    opts = {"actor": torch.optim.Adam(ref.actor.parameters(), lr=lr),
+            "critic": torch.optim.Adam(ref.critic.parameters(), lr=lr),
+            "alpha": torch.optim.Adam([ref.log_alpha], lr=lr)}
+    for _ in range(5):
+        batch = buf.sample(32, rng)
+        ours.update(batch)
+        _sb3_style_update(ref, opts, batch)
+    for name in ("actor", "critic", "critic_target"):
+        for p, q in zip(getattr(ours, name).parameters(), getattr(ref, name).parameters()):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ours.log_alpha.detach(), ref.log_alpha.detach())
+
+
 def test_sac_learns_a_one_step_bandit():
     """Reward −(a − 0.5)²: the deterministic action must move to 0.5."""
     rng = np.random.default_rng(0)
