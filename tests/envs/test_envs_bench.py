@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from ptrl.envs.bench import best_moving_average, read_curve, window_means
 
@@ -17,8 +18,8 @@ def test_window_means_take_episodes_ending_in_the_window():
 
 def test_best_moving_average_respects_the_budget():
     curve = np.column_stack([np.arange(1, 21) * 10, np.arange(20, dtype=float)])
-    assert best_moving_average(curve, n=5) == 17.0          # mean of 15..19
-    assert best_moving_average(curve, n=5, until=100) == 7.0  # episodes 1..10 → mean of 5..9
+    assert best_moving_average(curve, n=5) == pytest.approx(17.0)         # mean of 15..19
+    assert best_moving_average(curve, n=5, until=100) == pytest.approx(7.0)  # episodes 1..10 → mean of 5..9
     assert np.isnan(best_moving_average(curve, n=50))
 
 
