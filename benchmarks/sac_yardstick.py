@@ -24,24 +24,32 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=25_000)
     ap.add_argument("--budget", type=int, default=300_000, help="env steps both sides are compared at")
     ap.add_argument("--plot", type=Path, default=None)
+    ap.add_argument("--ref", action="append", default=[], metavar="LABEL=CSV",
+                    help="another run's curve.csv (e.g. SB3 on another seed), shown beside SB3; may be partial")
     args = ap.parse_args()
 
     ours = [read_curve(p) for p in args.curves]
     sb3 = read_curve(args.meta)
     last = min(int(c[-1, 0]) for c in ours)
-    steps = list(range(args.every, min(last, args.budget) + 1, args.every))
+    # milestones up to the budget; the last one counts when every run has episodes in its window
+    steps = [s for s in range(args.every, args.budget + 1, args.every) if s - 10_000 < last]
     per_seed = np.stack([window_means(c, steps) for c in ours])  # (seeds, milestones)
     ref = window_means(sb3, steps)
+    refs = [(label, read_curve(path)) for label, path in (r.split("=", 1) for r in args.ref)]
+    extra = [window_means(c, steps) for _, c in refs]
+    for (_, c), col in zip(refs, extra):
+        col[np.array(steps) - 10_000 >= c[-1, 0]] = np.nan  # past the end of a partial run
     names = [p.parent.name for p in args.curves]
-    print("| env steps | " + " | ".join(names) + " | mean ± std | SB3 |")
-    print("|---" * (len(names) + 3) + "|")
+    print("| env steps | " + " | ".join(names) + " | mean ± std | SB3 |" + "".join(f" {lb} |" for lb, _ in refs))
+    print("|---" * (len(names) + 3 + len(refs)) + "|")
     for j, s in enumerate(steps):
         cells = " | ".join(f"{v:.0f}" for v in per_seed[:, j])
-        print(f"| {s // 1000}k | {cells} | {np.nanmean(per_seed[:, j]):.0f} ± {np.nanstd(per_seed[:, j]):.0f} | {ref[j]:.0f} |")
-    until = min(last, args.budget)
+        more = "".join(" — |" if np.isnan(col[j]) else f" {col[j]:.0f} |" for col in extra)
+        print(f"| {s // 1000}k | {cells} | {np.nanmean(per_seed[:, j]):.0f} ± {np.nanstd(per_seed[:, j]):.0f} | {ref[j]:.0f} |{more}")
+    until = args.budget
     best = np.array([best_moving_average(c, until=until) for c in ours])
     final = per_seed[:, -1]
-    print(f"\nsteps compared: {until:,} (runs reached {[int(c[-1, 0]) for c in ours]})")
+    print(f"\nbudget: {until:,} env steps (last episode ends: {[int(c[-1, 0]) for c in ours]})")
     print(f"best 10-episode mean: ours {best.round(0).tolist()} (mean {best.mean():.0f} ± {best.std():.0f}), "
           f"SB3 {best_moving_average(sb3, until=until):.0f}")
     print(f"last-window mean: ours {final.round(0).tolist()} (mean {np.nanmean(final):.0f} ± {np.nanstd(final):.0f}), "
@@ -57,6 +65,9 @@ def main() -> None:
         for name, c in zip(names, ours):
             ax.plot(np.array(fine) / 1e3, window_means(c, fine), lw=1, alpha=0.7, label=f"ptrl {name}")
         ax.plot(np.array(fine) / 1e3, window_means(sb3, fine), "k", lw=2, label="SB3 seed 0 (yardstick)")
+        for label, c in refs:
+            mine = [s for s in fine if s - 10_000 < c[-1, 0]]
+            ax.plot(np.array(mine) / 1e3, window_means(c, mine), "k--", lw=1.2, label=label)
         ax.set(xlabel="env steps (thousands)", ylabel="training return (10k-step window mean)",
                title="SAC on Hopper-v5: ptrl vs Stable-Baselines3")
         ax.grid(alpha=0.3)
