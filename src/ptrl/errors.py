@@ -5,6 +5,8 @@ user can fix the input without reading ptrl's source.
 """
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from pathlib import Path
 
 
@@ -48,6 +50,16 @@ class SchemaError(DataError):
 
 class ConfigError(PtrlError):
     """A configuration value is out of range or inconsistent with the data."""
+
+
+def reject_unknown_fields(cls: type, d: Mapping[str, object], what: str) -> None:
+    """ConfigError naming the first key of `d` that is not a field of the dataclass `cls`
+    (a typo in a config file must not be dropped silently)."""
+    names = sorted(f.name for f in dataclasses.fields(cls))
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown {what}", field=unknown[0], found=unknown,
+                          expected=f"fields of {cls.__name__}: {names}")
 
 
 class CheckpointError(PtrlError):

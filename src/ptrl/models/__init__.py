@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from ptrl.errors import ConfigError
+from ptrl.errors import ConfigError, reject_unknown_fields
 from ptrl.models.base import RewardModel, RewardOutput
 from ptrl.models.flax import flax_gradients, from_flax, load_flax_params
 from ptrl.models.lstm import LSTMReward, LSTMRewardConfig
@@ -31,11 +31,7 @@ def make_config(kind: str, config: Mapping[str, Any]):
     if kind not in REGISTRY:
         raise ConfigError("unknown model kind", field="kind", found=kind, expected=f"one of {sorted(REGISTRY)}")
     cls = REGISTRY[kind][1]
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(config) - names)
-    if unknown:
-        raise ConfigError(f"unknown {kind} config field(s)", field=unknown[0], found=unknown,
-                          expected=f"fields of {cls.__name__}: {sorted(names)}")
+    reject_unknown_fields(cls, config, f"{kind} config field(s)")
     missing = sorted(f.name for f in dataclasses.fields(cls)
                      if f.default is dataclasses.MISSING and f.name not in config)
     if missing:

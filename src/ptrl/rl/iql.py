@@ -46,7 +46,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ptrl.data.episodes import EpisodeDataset
-from ptrl.errors import CheckpointError, ConfigError, DataError
+from ptrl.errors import CheckpointError, ConfigError, DataError, reject_unknown_fields
 from ptrl.io import atomic_path, write_json_atomic
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -133,10 +133,7 @@ class IQLConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> IQLConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ConfigError("unknown IQL config fields", field="config", found=unknown, expected=sorted(names))
+        reject_unknown_fields(cls, d, "IQL config fields")
         return cls(**dict(d))
 
     @property

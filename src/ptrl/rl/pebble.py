@@ -40,7 +40,7 @@ import ptrl.teachers.backflip  # noqa: F401  (registers the "backflip" teacher)
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.data.preferences import SKIP, PreferenceSet
 from ptrl.data.queries import QuerySet, segment_arrays
-from ptrl.errors import CheckpointError, ConfigError, PtrlError
+from ptrl.errors import CheckpointError, ConfigError, PtrlError, reject_unknown_fields
 from ptrl.io import atomic_path, write_json_atomic
 from ptrl.rl.buffer import ReplayBuffer
 from ptrl.rl.entropy import RunningStd, state_entropy_reward
@@ -138,10 +138,7 @@ class PebbleConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PebbleConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ConfigError("unknown PEBBLE option", field=unknown[0], found=unknown, expected=sorted(names))
+        reject_unknown_fields(cls, d, "PEBBLE option")
         d = dict(d)
         if isinstance(d.get("sac"), Mapping):
             d["sac"] = SACConfig(**d["sac"])

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Literal
 
-from ptrl.errors import ConfigError
+from ptrl.errors import ConfigError, reject_unknown_fields
 
 Validation = Literal["heldout", "train_tail"]
 
@@ -105,11 +105,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ConfigError("unknown training option", field=unknown[0], found=unknown,
-                              expected=f"one of {sorted(names)}")
+        reject_unknown_fields(cls, d, "training option")
         return cls(**d)
 
     @property
