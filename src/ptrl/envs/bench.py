@@ -2,6 +2,7 @@
 SAC updates, rendering. `python -m ptrl.envs.bench [--json]` (one torch thread, a few seconds each).
 
 Prints /proc/loadavg before and after, since on a shared machine the numbers depend on the load.
+The curve helpers at the end serve `benchmarks/sac_yardstick.py` (SAC runs against SB3's).
 """
 from __future__ import annotations
 
@@ -110,24 +111,6 @@ def render_fps(size: int, frames: int = 60) -> tuple[float, float]:
     return fps, enc
 
 
-def compare_to_sb3(curve_csv: str | Path, meta_json: str | Path, every: int = 25_000,
-                   window: int = 10_000) -> list[dict[str, float]]:
-    """Mean training-episode return in (s − window, s] for our SAC run and the SB3 yardstick
-    (../shared/datasets/meta.json `training_curve`), at s = every, 2·every, … up to our last step."""
-    import csv
-
-    rows = list(csv.DictReader(open(curve_csv)))
-    ours = np.array([[float(r["env_steps"]), float(r["episode_return"])] for r in rows])
-    sb3 = np.array(json.loads(Path(meta_json).read_text())["training_curve"]["rows"], dtype=float)
-    out = []
-    for s in range(every, int(ours[-1, 0]) + 1, every):
-        def mean(a):
-            sel = a[(a[:, 0] > s - window) & (a[:, 0] <= s), 1]
-            return float(sel.mean()) if sel.size else float("nan")
-        out.append({"env_steps": s, "ours": round(mean(ours), 1), "sb3": round(mean(sb3), 1)})
-    return out
-
-
 def read_curve(path: str | Path) -> np.ndarray:
     """A training curve as (episodes, 2): env steps at each episode end, and its return.
 
@@ -163,14 +146,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--skip-render", action="store_true")
-    ap.add_argument("--compare", nargs=2, metavar=("CURVE_CSV", "META_JSON"),
-                    help="only compare a SAC run's curve.csv with the SB3 meta.json training curve")
-    ap.add_argument("--every", type=int, default=25_000)
     args = ap.parse_args()
-    if args.compare:
-        for row in compare_to_sb3(*args.compare, every=args.every):
-            print(json.dumps(row))
-        return
     import torch
 
     torch.set_num_threads(1)
