@@ -276,6 +276,23 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _wait_for_app(client, thread, out: dict, timeout: float = 120) -> None:
+    """Poll until the PEBBLE loop's labelling app answers; fail if the loop thread died first."""
+    import httpx
+
+    t0 = time.monotonic()
+    while True:
+        assert thread.is_alive(), out.get("error")
+        assert time.monotonic() - t0 < timeout
+        try:
+            if client.get("/api/me").status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+
+
+
 def test_loop_pauses_for_humans_and_resumes_with_their_labels(tmp_path):
     import httpx
 
@@ -300,16 +317,7 @@ def test_loop_pauses_for_humans_and_resumes_with_their_labels(tmp_path):
     th = threading.Thread(target=loop, daemon=True)
     th.start()
     client = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"}, timeout=10)
-    t0 = time.monotonic()
-    while True:  # the loop pauses: the app comes up with the stage's queries
-        assert th.is_alive(), out.get("error")
-        assert time.monotonic() - t0 < 120
-        try:
-            if client.get("/api/me").status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        time.sleep(0.1)
+    _wait_for_app(client, th, out)  # the loop pauses: the app comes up with the stage's queries
     me = client.get("/api/me").json()
     assert me["project"] == "flip-stage1" and me["progress"]["total"] == cfg.num_queries
     assert "result" not in out  # still waiting for labels
@@ -382,15 +390,7 @@ def test_human_app_serves_videos_of_the_buffer_segments(tmp_path):
                                                                    teacher=teacher, stop_after_stages=1)), daemon=True)
     th.start()
     client = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"}, timeout=120)
-    t0 = time.monotonic()
-    while True:
-        assert th.is_alive() and time.monotonic() - t0 < 120
-        try:
-            if client.get("/api/me").status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        time.sleep(0.1)
+    _wait_for_app(client, th, out)
     q = client.get("/api/next").json()["query"]
     video = client.get(q["videos"][1])
     assert video.status_code == 200 and video.headers["content-type"] == "video/mp4"
