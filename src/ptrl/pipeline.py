@@ -118,7 +118,10 @@ class RelabelConfig:
     mode: str = "last"  # official --label_mode default
     diff: bool = False  # official --use_diff default
     window: int = 0  # 0: the model's training segment length (ptrl default; the code's flag says 25)
-    normalize: bool = True  # the official per-domain normalisation of train_offline.py
+    # ptrl.relabel.normalize method: "official" (train_offline.py's per-domain scale), "paper",
+    # "minmax", "shifted" or "none"; the default is chosen by the study in docs/results.md.
+    # TOML `true` / `false` (the older boolean key) mean "official" / "none".
+    normalize: str = "minmax"
 
 
 @dataclasses.dataclass
@@ -198,6 +201,9 @@ class PipelineConfig:
         if self.relabel.mode not in ("last", "mean"):
             raise ConfigError("unknown relabel mode", file=file, field="relabel.mode", found=self.relabel.mode,
                               expected="'last' or 'mean'")
+        from ptrl.relabel.normalize import check_method
+
+        check_method(self.relabel.normalize, field="relabel.normalize")
         if self.dataset.flatten not in ("none", "d4rl-qlearning", "d4rl-qlearning-antmaze"):
             raise ConfigError("unknown flattening", file=file, field="dataset.flatten", found=self.dataset.flatten,
                               expected="'none', 'd4rl-qlearning' or 'd4rl-qlearning-antmaze'")
@@ -238,6 +244,9 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> PipelineConf
 
 def config_from_dict(data: Mapping[str, Any], file: str | Path | None = None) -> PipelineConfig:
     """Build a PipelineConfig from nested dicts (a parsed TOML file), strictly: no unknown keys."""
+    relabel = data.get("relabel")
+    if isinstance(relabel, Mapping) and isinstance(relabel.get("normalize"), bool):  # the older boolean key
+        data = {**data, "relabel": {**relabel, "normalize": "official" if relabel["normalize"] else "none"}}
     return _build(PipelineConfig, data, "", file)
 
 
@@ -858,10 +867,8 @@ def _relabel_stage(config: PipelineConfig, stages: Stages, method: str, seed: in
             ckpt = stages.run_dir / reward_done["info"]["checkpoint"]
             model = load_reward_model(ckpt)
             rewards = _relabel(model, ds, r, ckpt, config.queries.segment_length, stages.run_dir / "cache")
-            if r.normalize:
-                rewards = _normalize(rewards, ds, task)
-            how = f"relabelled ({r.mode}{', diff' if r.diff else ''}), " + \
-                  ("normalised per domain" if r.normalize else "not normalised")
+            rewards = _normalize(rewards, ds, task, r.normalize)
+            how = f"relabelled ({r.mode}{', diff' if r.diff else ''}), normalised: {r.normalize}"
         seconds = time.perf_counter() - t0
         rewards = np.asarray(rewards, dtype=np.float32)
         np.save(folder / "rewards.npy", rewards)
@@ -883,10 +890,10 @@ def _relabel(model: Any, ds: Any, r: RelabelConfig, checkpoint: Path, segment_le
     return relabel(model, ds, window, mode=r.mode, diff=r.diff, cache_dir=cache_dir)
 
 
-def _normalize(rewards: np.ndarray, ds: Any, task: Any) -> np.ndarray:
+def _normalize(rewards: np.ndarray, ds: Any, task: Any, method: str) -> np.ndarray:
     from ptrl.relabel import normalize
 
-    return normalize(rewards, ds, task.domain, max_episode_steps=task.max_episode_steps)
+    return normalize(rewards, ds, task.domain, max_episode_steps=task.max_episode_steps, method=method)
 
 
 def _task_reward(ds: Any, task: Any) -> np.ndarray:

@@ -1,19 +1,25 @@
-"""Scale relabelled rewards the way the official IQL scripts do before training (pt_official.md §4.2).
+"""Scale relabelled rewards before IQL trains on them: the official per-domain code, and fixes.
+
+A preference loss only sees differences of segment scores, so r̂ is identified up to a scale and an
+*offset* (adding c to every r̂_t changes no preference probability of two equal-length segments).
+The official scaling keeps whatever offset training happened to give, and on tasks that end when
+the agent falls (Hopper, Walker2d) a negative mean reward makes falling early pay. The methods
+(docs/results.md has the study that picked the default, docs/fidelity.md the deviation):
 
 R_τ = Σ_{t∈τ} r̂_t over each episode (the dones_float split, i.e. `EpisodeDataset.episode_starts`),
 R_min / R_max over episodes, L_τ the length of the transition's own episode, T = max_episode_steps:
 
-- antmaze:    (r̂ − R_min/L_τ) / (R_max − R_min) · T, then −1   (train_offline.normalize + L116–121)
-- locomotion: r̂ / (R_max − R_min) · T, then +0.5
-- adroit:     r̂ / (R_max − R_min) · T                            (no offset)
-- robomimic:  r̂ / (R_max − R_min) · T                            (robosuite_train_offline.py: the −1 is commented out)
-- maze2d:     r̂ / (R_max − R_min) · T                            (what the code does for any other env name:
-              no 'antmaze' shift, no hopper/walker2d/halfcheetah offset; the paper runs no maze2d task)
-
-`final=False` returns what `normalize()` itself returns (golden `norm/*/<domain>_normalize`);
-`final=True` (default) adds the per-domain offset applied right after it, i.e. what IQL trains on
-(golden `norm/*/<domain>_final`). `formula="paper"` is the appendix's printed formula
-T · (r̂ − R_max) / (R_max − R_min), which the code does not use (docs/fidelity.md).
+- ``official`` — what the authors' IQL scripts do (docs/fidelity.md), per domain:
+  - antmaze:    (r̂ − R_min/L_τ) / (R_max − R_min) · T, then −1
+  - locomotion: r̂ / (R_max − R_min) · T, then +0.5
+  - adroit, robomimic, maze2d: r̂ / (R_max − R_min) · T (no offset; maze2d is what the code does for
+    any other environment name, and the paper runs no maze2d task)
+  `final=False` leaves out the offset added after the code's normalize() (golden `_normalize`).
+- ``paper`` — the appendix's printed formula T · (r̂ − R_max) / (R_max − R_min), which the code does not use.
+- ``minmax`` — (r̂ − min r̂) / (max r̂ − min r̂) over the dataset's transitions: every reward in [0, 1].
+- ``shifted`` — the official scale r̂ · T / (R_max − R_min), shifted by its minimum over transitions so
+  that every per-step reward is ≥ 0 (the official scale without the unidentified offset).
+- ``none`` — r̂ unchanged.
 """
 from __future__ import annotations
 
@@ -26,6 +32,11 @@ from ptrl.errors import ConfigError, DataError
 
 Domain = Literal["locomotion", "antmaze", "adroit", "robomimic", "maze2d"]
 DOMAINS = ("locomotion", "antmaze", "adroit", "robomimic", "maze2d")
+Method = Literal["official", "paper", "minmax", "shifted", "none"]
+METHODS = ("official", "paper", "minmax", "shifted", "none")
+#: what the pipeline, `ptrl relabel --task` and `ptrl train-iql` use unless told otherwise
+#: (chosen by the study in docs/results.md)
+DEFAULT_METHOD: Method = "minmax"
 #: offset the official scripts add after normalize() (train_offline.make_env_and_dataset)
 FINAL_OFFSET = {"locomotion": 0.5, "antmaze": -1.0, "adroit": 0.0, "robomimic": 0.0, "maze2d": 0.0}
 
@@ -36,19 +47,34 @@ def normalize(
     domain: Domain,
     max_episode_steps: int = 1000,
     *,
+    method: Method = "official",
     final: bool = True,
     formula: Literal["code", "paper"] = "code",
 ) -> np.ndarray:
-    """Normalised rewards (N,) float32 for IQL; see the module docstring for the per-domain formulas."""
+    """Normalised rewards (N,) float32 for IQL; see the module docstring for the formulas.
+
+    `method` picks the formula; `formula="paper"` is the older spelling of `method="paper"`.
+    """
     if domain not in DOMAINS:
         raise ConfigError("unknown normalisation domain", field="domain", found=domain, expected=f"one of {DOMAINS}")
     if formula not in ("code", "paper"):
         raise ConfigError("unknown normalisation formula", field="formula", found=formula,
                           expected="'code' or 'paper'")
+    check_method(method)
+    if formula == "paper":
+        method = "paper"
     r = np.asarray(rewards, dtype=np.float64)
     if r.shape != (len(dataset),):
         raise DataError("rewards do not match the dataset", field="rewards", found=r.shape,
                         expected=f"({len(dataset)},)")
+    if method == "none":
+        return r.astype(np.float32)
+    if method == "minmax":
+        lo, hi = float(r.min()), float(r.max())
+        if not hi > lo:
+            raise DataError("all rewards are equal, so min-max scaling is undefined", field="rewards",
+                            found=f"min = max = {lo}", expected="at least two different rewards")
+        return ((r - lo) / (hi - lo)).astype(np.float32)
     returns = np.add.reduceat(r, dataset.episode_starts)  # (E,) R_τ of the relabelled rewards
     r_min, r_max = float(returns.min()), float(returns.max())
     spread = r_max - r_min
@@ -56,8 +82,10 @@ def normalize(
         raise DataError("all episode returns are equal, so the reward scale is undefined", field="rewards",
                         found=f"R_min = R_max = {r_min}", expected="at least two episodes with different returns")
     T = float(max_episode_steps)
-    if formula == "paper":
+    if method == "paper":
         out = T * (r - r_max) / spread
+    elif method == "shifted":
+        out = (r - r.min()) / spread * T
     else:
         if domain == "antmaze":
             lengths = dataset.episode_lengths[dataset.episode_index].astype(np.float64)
@@ -67,3 +95,11 @@ def normalize(
         if final:
             out = out + FINAL_OFFSET[domain]
     return out.astype(np.float32)
+
+
+def check_method(method: str, field: str = "method") -> str:
+    """`method` if it names a normalisation, else a ConfigError naming `field`."""
+    if method not in METHODS:
+        raise ConfigError("unknown reward normalisation", field=field, found=repr(method),
+                          expected=f"one of {list(METHODS)} (docs/results.md compares them)")
+    return method

@@ -100,12 +100,19 @@ def maze_score(segment: Mapping[str, np.ndarray], hover_distance: float = 0.5, h
 
 @dataclasses.dataclass(frozen=True)
 class CriterionTeacher:
-    """y = 1 if score(σ¹) − score(σ⁰) > tie_margin, 0 if score(σ⁰) − score(σ¹) > tie_margin, else 0.5."""
+    """y = 1 if score(σ¹) − score(σ⁰) > margin, 0 if score(σ⁰) − score(σ¹) > margin, else 0.5 (equal).
+
+    The margin is `tie_margin` in the criterion's units ("absolute" ties), or, when `tie_frac` is
+    given, `tie_frac` × the standard deviation of all segment scores of the query set being labelled
+    ("relative" ties): a person calls two segments equal when they differ by little compared with the
+    variety they are shown, whatever the criterion's units. docs/data.md has the calibration.
+    """
 
     criterion: Criterion
     tie_margin: float = 0.0
     name: str | None = None
     options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    tie_frac: float | None = None
 
     def __post_init__(self) -> None:
         if not callable(self.criterion):
@@ -113,13 +120,15 @@ class CriterionTeacher:
                               found=type(self.criterion).__name__)
         if not self.tie_margin >= 0:
             raise ConfigError("tie_margin must be >= 0", field="tie_margin", found=self.tie_margin)
+        if self.tie_frac is not None and not self.tie_frac >= 0:
+            raise ConfigError("tie_frac must be >= 0", field="tie_frac", found=self.tie_frac)
 
     @property
     def spec(self) -> str:
         name = self.name or f"criterion={getattr(self.criterion, '__qualname__', repr(self.criterion))}"
         opts = dict(self.options)
-        if self.tie_margin:
-            opts["tie_margin"] = self.tie_margin
+        if self.tie_frac is None and self.tie_margin and "ties" not in opts:
+            opts.setdefault("tie_margin", self.tie_margin)
         return format_options(name, opts)
 
     def scores(self, dataset: EpisodeDataset, starts: np.ndarray, segment_length: int) -> np.ndarray:
@@ -134,28 +143,93 @@ class CriterionTeacher:
             out[m] = value
         return out
 
+    def margin(self, s0: np.ndarray, s1: np.ndarray) -> float:
+        """The tie margin for a query set whose segments scored s0 and s1."""
+        if self.tie_frac is None:
+            return float(self.tie_margin)
+        return float(self.tie_frac * np.concatenate([s0, s1]).std())
+
     def label(self, dataset: EpisodeDataset, queries: QuerySet,
               rng: np.random.Generator | None = None) -> PreferenceSet:
         check_queries(dataset, queries)
         s0 = self.scores(dataset, queries.starts_0, queries.segment_length)
         s1 = self.scores(dataset, queries.starts_1, queries.segment_length)
+        margin = self.margin(s0, s1)
         labels = np.full(len(queries), 0.5)
-        labels[s1 - s0 > self.tie_margin] = 1.0
-        labels[s0 - s1 > self.tie_margin] = 0.0
+        labels[s1 - s0 > margin] = 1.0
+        labels[s0 - s1 > margin] = 0.0
         return make_preferences(queries, labels, self.spec, dataset)
 
 
-#: Human-like teachers by name: the criterion, and the tie margin in the criterion's units.
-HUMAN_TEACHERS: dict[str, tuple[Callable[..., float], dict[str, Any], float]] = {
-    "hopper-human": (locomotion_score, {"body": HOPPER}, 0.05),
-    "walker2d-human": (locomotion_score, {"body": WALKER2D}, 0.05),
-    "antmaze-human": (maze_score, {"hover_distance": 0.5}, 0.1),
-    "pointmaze-human": (maze_score, {"hover_distance": 0.1, "flip_penalty": 0.0}, 0.05),
+@dataclasses.dataclass(frozen=True)
+class HumanTeacherSpec:
+    """A named human-like teacher: its criterion, and its default tie rule.
+
+    `tie_frac` (relative ties) is calibrated so that the teacher gives as many "equal" answers as the
+    paper's human annotators did on the same kind of data (docs/data.md); None means no calibration
+    data exists here and the absolute `tie_margin` (criterion units) is the default.
+    """
+
+    criterion: Callable[..., float]
+    fixed: Mapping[str, Any]
+    tie_margin: float
+    tie_frac: float | None = None
+
+
+#: Human-like teachers by name. Tie rates of the released human labels (docs/data.md): 38 % on
+#: hopper-medium-replay, 23 % on walker2d-medium-replay; the fractions below reproduce them on the
+#: medium-replay datasets with 500 queries of H = 100.
+HUMAN_TEACHERS: dict[str, HumanTeacherSpec] = {
+    "hopper-human": HumanTeacherSpec(locomotion_score, {"body": HOPPER}, 0.05, tie_frac=0.133),
+    "walker2d-human": HumanTeacherSpec(locomotion_score, {"body": WALKER2D}, 0.05, tie_frac=0.2),
+    "antmaze-human": HumanTeacherSpec(maze_score, {"hover_distance": 0.5}, 0.1),
+    "pointmaze-human": HumanTeacherSpec(maze_score, {"hover_distance": 0.1, "flip_penalty": 0.0}, 0.05),
 }
 
 
-def human_teacher(name: str, tie_margin: float | None = None, **options: Any) -> CriterionTeacher:
-    """A named human-like teacher; `options` override the criterion's keyword arguments."""
-    fn, fixed, margin = HUMAN_TEACHERS[name]
-    return CriterionTeacher(functools.partial(fn, **fixed, **options), margin if tie_margin is None else tie_margin,
-                            name=name, options=options)
+def human_teacher(name: str, tie_margin: float | None = None, ties: str | None = None,
+                  tie_frac: float | None = None, **options: Any) -> CriterionTeacher:
+    """A named human-like teacher; `options` override the criterion's keyword arguments.
+
+    Ties: `ties="relative"` (the default where calibrated) with `tie_frac` × the spread of the set's
+    scores, or `ties="absolute"` / an explicit `tie_margin` for the fixed margin of earlier versions.
+    """
+    h = HUMAN_TEACHERS[name]
+    if ties not in (None, "relative", "absolute"):
+        raise ConfigError("unknown tie rule", field="ties", found=repr(ties), expected="'relative' or 'absolute'")
+    if tie_margin is not None and (ties == "relative" or tie_frac is not None):
+        raise ConfigError("tie_margin is the absolute rule; give it or tie_frac, not both", field="tie_margin",
+                          found=f"tie_margin={tie_margin}, ties={ties}, tie_frac={tie_frac}")
+    if tie_frac is not None and ties == "absolute":
+        raise ConfigError("tie_frac is the relative rule", field="tie_frac", found="ties=absolute")
+    relative = tie_margin is None and ties != "absolute" and (tie_frac is not None or ties == "relative"
+                                                               or h.tie_frac is not None)
+    fn = functools.partial(h.criterion, **h.fixed, **options)
+    opts = dict(options)
+    if relative:
+        frac = h.tie_frac if tie_frac is None else float(tie_frac)
+        if frac is None:
+            raise ConfigError("this teacher has no calibrated relative tie rule", field="ties", found="relative",
+                              expected="tie_frac=F as well, or the absolute rule")
+        if tie_frac is not None and frac != h.tie_frac:
+            opts["tie_frac"] = frac
+        elif h.tie_frac is None:
+            opts["ties"] = "relative"
+        return CriterionTeacher(fn, 0.0, name=name, options=opts, tie_frac=frac)
+    margin = h.tie_margin if tie_margin is None else float(tie_margin)
+    if tie_margin is None and h.tie_frac is not None:
+        opts["ties"] = "absolute"
+    return CriterionTeacher(fn, margin, name=name, options=opts)
+
+
+def calibrate_tie_frac(teacher: CriterionTeacher, dataset: EpisodeDataset, queries: QuerySet,
+                       tie_rate: float) -> float:
+    """The `tie_frac` at which `teacher` calls `tie_rate` of `queries` equal (how the table above was set)."""
+    if not 0.0 <= tie_rate < 1.0:
+        raise ConfigError("tie_rate must be in [0, 1)", field="tie_rate", found=tie_rate)
+    s0 = teacher.scores(dataset, queries.starts_0, queries.segment_length)
+    s1 = teacher.scores(dataset, queries.starts_1, queries.segment_length)
+    spread = float(np.concatenate([s0, s1]).std())
+    if not spread > 0:
+        raise DataError("all segments score the same", field="queries", expected="segments with different scores")
+    return float(np.quantile(np.abs(s1 - s0), tie_rate) / spread)
