@@ -236,7 +236,7 @@ def load_config(path: str | Path, overrides: Sequence[str] = ()) -> PipelineConf
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"not valid TOML ({exc})", file=path) from None
     for item in overrides:
-        _apply_override(data, item, path)
+        apply_override(data, item, path)
     config = config_from_dict(data, file=path)
     config.base_dir = str(path.resolve().parent)
     return config.validate(file=path)
@@ -250,7 +250,7 @@ def config_from_dict(data: Mapping[str, Any], file: str | Path | None = None) ->
     return _build(PipelineConfig, data, "", file)
 
 
-def _apply_override(data: dict[str, Any], item: str, file: Path) -> None:
+def apply_override(data: dict[str, Any], item: str, file: Path) -> None:
     key, sep, raw = item.partition("=")
     if not sep or not key.strip():
         raise ConfigError("an override must look like key.path=value", field="--set", found=repr(item),
@@ -803,7 +803,8 @@ def _reward_stage(config: PipelineConfig, stages: Stages, method: str, seed: int
             np.savez(folder / "heldout_scores.npz", score_0=s0, score_1=s1, labels=held.labels)
             m = preference_metrics(s0, s1, held.labels)
             info.update(heldout_accuracy=m["accuracy"], heldout_loss=m["loss"], heldout_ece=m["ece"],
-                        heldout_n=m["n_nontie"])
+                        heldout_n=m["n_nontie"], heldout_tie_share=m["tie_share"],
+                        heldout_loss_nontie=m["loss_nontie"])
         return info
 
     return stages.run(f"reward/{method}/seed{seed}", inputs, run)

@@ -70,9 +70,18 @@ def test_reward_override_tables_are_checked(tmp_path):
 
 
 def test_shipped_configs_load():
-    for p in sorted((REPO / "configs").glob("*.toml")):
-        c = load_config(p)
-        assert c.methods and c.seeds, p
+    from ptrl.study import load_study
+
+    paths = sorted((REPO / "configs").glob("*.toml"))
+    assert {"demo.toml", "hopper-cpu.toml", "table1-cpu.toml"} <= {p.name for p in paths}
+    for p in paths:
+        if "[tasks." in p.read_text():  # a study: one pipeline config per task
+            study = load_study(p)
+            configs = [study.config(t, n) for t in study.tasks for n in study.normalize]
+        else:
+            configs = [load_config(p)]
+        for c in configs:
+            assert c.methods and c.seeds, p
 
 
 def test_stage_key_is_canonical():

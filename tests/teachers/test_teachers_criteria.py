@@ -100,3 +100,79 @@ def test_custom_criterion_teacher_and_tie_margin():
     assert p.labels.tolist() == [0.5, 0.5] and "final_obs" in p.teacher
     with pytest.raises(DataError, match="criterion returned a non-finite score"):
         CriterionTeacher(lambda s: float("nan")).label(ds, q)
+
+
+# ---------------------------------------------------------------------- tie rules
+def _scored_dataset(n_episodes=40, length=10, seed=0):
+    """Episodes whose per-step reward is constant, so a segment's summed reward is known exactly."""
+    rng = np.random.default_rng(seed)
+    level = rng.normal(size=n_episodes)
+    terminals = np.zeros(n_episodes * length, bool)
+    terminals[length - 1::length] = True
+    return EpisodeDataset.from_arrays(observations=rng.normal(size=(n_episodes * length, 3)),
+                                      actions=np.zeros((n_episodes * length, 1)),
+                                      rewards=np.repeat(level, length), terminals=terminals)
+
+
+def _sum_of_rewards(seg):
+    return float(seg["rewards"].sum())
+
+
+def test_relative_margin_is_a_fraction_of_the_score_spread():
+    ds = _scored_dataset()
+    q = sample_queries(ds, 200, segment_length=5, rng=np.random.default_rng(1))
+    teacher = CriterionTeacher(_sum_of_rewards, tie_frac=0.3)
+    s0, s1 = teacher.scores(ds, q.starts_0, 5), teacher.scores(ds, q.starts_1, 5)
+    margin = 0.3 * np.concatenate([s0, s1]).std()
+    assert teacher.margin(s0, s1) == pytest.approx(margin)
+    labels = teacher.label(ds, q).labels
+    np.testing.assert_array_equal(labels == 0.5, np.abs(s1 - s0) <= margin)
+    # the rule does not depend on the criterion's units
+    scaled = CriterionTeacher(lambda seg: 1000.0 * _sum_of_rewards(seg), tie_frac=0.3).label(ds, q).labels
+    np.testing.assert_array_equal(scaled, labels)
+
+
+def test_calibrated_tie_frac_reproduces_its_target_rate():
+    from ptrl.teachers.criteria import calibrate_tie_frac
+
+    ds = _scored_dataset()
+    q = sample_queries(ds, 400, segment_length=5, rng=np.random.default_rng(2))
+    for target in (0.1, 0.23, 0.38):
+        frac = calibrate_tie_frac(CriterionTeacher(_sum_of_rewards), ds, q, target)
+        share = float(np.mean(CriterionTeacher(_sum_of_rewards, tie_frac=frac).label(ds, q).labels == 0.5))
+        assert share == pytest.approx(target, abs=1.5 / len(q))
+
+
+def test_human_teachers_reproduce_the_released_human_tie_rates(datasets_dir):
+    """hopper-human / walker2d-human: 38 % and 23 % ties, as the paper's annotators gave (docs/data.md)."""
+    for name, file, target in (("hopper-human", "hopper-v5-sac-medium-replay.hdf5", 0.382),
+                               ("walker2d-human", "walker2d-v5-sac-medium-replay.hdf5", 0.234)):
+        ds = load_d4rl_hdf5(datasets_dir / file)
+        teacher = make_teacher(name)
+        shares = [np.mean(teacher.label(ds, sample_queries(ds, 500, segment_length=100,
+                                                           rng=np.random.default_rng(s))).labels == 0.5)
+                  for s in range(4)]
+        assert abs(np.mean(shares) - target) < 0.05, (name, shares)
+        # the rule of earlier versions is one option away and gives far fewer ties
+        old = make_teacher(f"{name}:ties=absolute").label(
+            ds, sample_queries(ds, 500, segment_length=100, rng=np.random.default_rng(0))).labels
+        assert np.mean(old == 0.5) < 0.12
+
+
+def test_tie_rule_options_and_specs():
+    from ptrl.errors import ConfigError
+
+    assert make_teacher("hopper-human").spec == "hopper-human"
+    assert make_teacher("hopper-human:ties=absolute").spec == "hopper-human:ties=absolute"
+    assert make_teacher("hopper-human:tie_margin=0.1").tie_frac is None
+    assert make_teacher("hopper-human:tie_frac=0.3").tie_frac == 0.3
+    assert make_teacher("antmaze-human").tie_frac is None  # no human tie data here: the absolute margin
+    for spec in ("hopper-human", "hopper-human:ties=absolute", "walker2d-human:tie_frac=0.25",
+                 "antmaze-human:ties=relative,tie_frac=0.2"):
+        assert make_teacher(make_teacher(spec).spec).spec == make_teacher(spec).spec
+    with pytest.raises(ConfigError, match="field 'ties': unknown tie rule"):
+        make_teacher("hopper-human:ties=fuzzy")
+    with pytest.raises(ConfigError, match="field 'tie_margin'"):
+        make_teacher("hopper-human:tie_margin=0.1,tie_frac=0.2")
+    with pytest.raises(ConfigError, match="no calibrated relative tie rule"):
+        make_teacher("antmaze-human:ties=relative")

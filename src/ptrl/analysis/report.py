@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ptrl.analysis import plots
+from ptrl.analysis.checks import episode_length_checks
 from ptrl.analysis.tables import METHOD_LABELS, summarize, to_html
 from ptrl.errors import DataError
 from ptrl.io import write_text_atomic
@@ -58,7 +59,8 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments
     video = rep.get("video", True) if video is None else video
     runs = _collect_runs(run_dir, config)
 
-    sections = [_results(runs, config.get("task", "")), _overview(run_dir, manifest, runs), _curves(run_dir, runs, config),
+    dataset_length = ((manifest.get("fingerprints") or {}).get("dataset_summary") or {}).get("episode_length", {})
+    sections = [_results(runs, config.get("task", ""), dataset_length.get("mean")), _overview(run_dir, manifest, runs), _curves(run_dir, runs, config),
                 _accuracy(runs)]
     log("report: agreement and segment figures")
     sections += _models_on_segments(run_dir, manifest, runs, segments, video, rep.get("video_size", 256), log)
@@ -171,7 +173,7 @@ def _records(runs: Sequence[_Run], task: str = "") -> list[dict[str, Any]]:
     return recs
 
 
-def _results(runs: Sequence[_Run], task: str = "") -> Section:
+def _results(runs: Sequence[_Run], task: str = "", dataset_length: float | None = None) -> Section:
     recs = _records(runs, "score")
     score = summarize(recs, "normalized_score")
     raw = summarize([{**r, "task": "raw return"} for r in recs], "return")
@@ -185,15 +187,23 @@ def _results(runs: Sequence[_Run], task: str = "") -> Section:
     evals = [r for r in runs if r.evaluate]
     if evals:
         body += ("<table class='results'><thead><tr><th>run</th><th>episodes</th><th>mean length</th>"
-                 "<th>returns</th></tr></thead><tbody>")
+                 "<th>episode-length check</th><th>returns</th></tr></thead><tbody>")
+        checks = episode_length_checks(runs, dataset_length)
         for r in evals:
             info = r.evaluate["info"]
             rets = info.get("returns") or []
             length = info.get("length_mean")
+            ok, why = checks[(r.method, r.seed)]
             body += (f"<tr><td>{html.escape(f'{r.method}/seed{r.seed}')}</td><td>{info.get('episodes', len(rets))}</td>"
                      f"<td>{'–' if length is None else f'{length:.0f}'}</td>"
+                     f"<td class='{'ok' if ok else 'warn'}'>{html.escape(why)}</td>"
                      f"<td>{html.escape(', '.join(f'{v:.1f}' for v in rets))}</td></tr>")
         body += "</tbody></table>"
+        short = [f"{m}/seed{s}" for (m, s), (ok, _) in checks.items() if not ok]
+        if short:
+            body += (f"<p class='note'><b>{html.escape(', '.join(short))}</b>: evaluation episodes end far earlier "
+                     "than the reference (see the check column): the agent falls. When the rewards it trained on "
+                     "have a negative mean (table below), ending early is what they pay for.</p>")
     body += _reward_stats(runs)
     return Section("Results", body, "results")
 
@@ -476,6 +486,7 @@ table.results td{text-align:right;font-variant-numeric:tabular-nums}table.result
 table.kv th{background:#f5f5f5;white-space:nowrap}.note{color:#555;font-size:.9em}
 .row{display:flex;flex-wrap:wrap;gap:12px;align-items:flex-start}img{max-width:100%}
 figure{margin:0}figcaption{font-size:.8em;color:#555;text-align:center}
+td.warn{color:#b00020;font-weight:600}td.ok{color:#1b5e20}
 .segment{border:1px solid #eee;border-radius:6px;padding:6px 10px;margin:10px 0}
 """
 

@@ -30,6 +30,7 @@ _STAGES: list[str] = [
     "iql",
     "pipeline",
     "pebble",
+    "study",
 ]
 
 

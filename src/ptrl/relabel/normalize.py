@@ -16,9 +16,11 @@ R_min / R_max over episodes, L_τ the length of the transition's own episode, T 
     any other environment name, and the paper runs no maze2d task)
   `final=False` leaves out the offset added after the code's normalize() (golden `_normalize`).
 - ``paper`` — the appendix's printed formula T · (r̂ − R_max) / (R_max − R_min), which the code does not use.
-- ``minmax`` — (r̂ − min r̂) / (max r̂ − min r̂) over the dataset's transitions: every reward in [0, 1].
+- ``minmax`` — (r̂ − min r̂) / (max r̂ − min r̂) over the dataset's transitions: every reward in [0, 1],
+  and the result does not depend on the offset (nor the scale) of r̂ at all.
 - ``shifted`` — the official scale r̂ · T / (R_max − R_min), shifted by its minimum over transitions so
-  that every per-step reward is ≥ 0 (the official scale without the unidentified offset).
+  that every per-step reward is ≥ 0. The offset no longer decides the sign, but it still enters the
+  scale through R_max − R_min when episodes differ in length (an offset c adds c·L_τ to R_τ).
 - ``none`` — r̂ unchanged.
 """
 from __future__ import annotations

@@ -51,6 +51,10 @@ def preference_loss(
 def preference_metrics(score_0: np.ndarray, score_1: np.ndarray, labels: np.ndarray) -> dict[str, float]:
     """Loss, accuracy on non-tie labels and ECE for one set of pairs (skipped pairs ignored).
 
+    Ties are counted honestly: `accuracy` is over non-ties only (a tie has no right side), `tie_share`
+    says how many labels that leaves out, `loss` is the preference loss over all labels (a model that
+    predicts 0.5 for a tie gets that tie's minimum, log 2), and `loss_nontie` / `loss_tie` split it.
+
     `prob` is P(σ¹ ≻ σ⁰) = sigmoid(ℓ¹ − ℓ⁰). Accuracy counts a non-tie pair as right when the model
     prefers the labelled segment (prob > 0.5 for y = 1, < 0.5 for y = 0; exactly 0.5 counts half).
     ECE bins prob into 10 equal-width bins and averages |mean prob − mean y| weighted by bin size; ties
@@ -63,10 +67,12 @@ def preference_metrics(score_0: np.ndarray, score_1: np.ndarray, labels: np.ndar
     s0, s1, y = s0[keep], s1[keep], y[keep]
     n = int(y.size)
     if n == 0:
-        return {"loss": float("nan"), "accuracy": float("nan"), "ece": float("nan"), "n": 0, "n_nontie": 0}
+        return {"loss": float("nan"), "accuracy": float("nan"), "ece": float("nan"), "n": 0, "n_nontie": 0,
+                "tie_share": float("nan"), "loss_nontie": float("nan"), "loss_tie": float("nan")}
     d = s1 - s0
     # log softmax of [s0, s1]: log p1 = −softplus(−d), log p0 = −softplus(d)
-    loss = float(np.mean((1 - y) * np.logaddexp(0.0, d) + y * np.logaddexp(0.0, -d)))
+    per_pair = (1 - y) * np.logaddexp(0.0, d) + y * np.logaddexp(0.0, -d)
+    loss = float(np.mean(per_pair))
     prob = 0.5 * (1.0 + np.tanh(0.5 * d))  # stable sigmoid
     nontie = (y == 0.0) | (y == 1.0)
     if nontie.any():
@@ -81,6 +87,9 @@ def preference_metrics(score_0: np.ndarray, score_1: np.ndarray, labels: np.ndar
         "ece": expected_calibration_error(prob, y),
         "n": n,
         "n_nontie": int(nontie.sum()),
+        "tie_share": float(1.0 - nontie.mean()),
+        "loss_nontie": float(per_pair[nontie].mean()) if nontie.any() else float("nan"),
+        "loss_tie": float(per_pair[~nontie].mean()) if (~nontie).any() else float("nan"),
     }
 
 

@@ -380,7 +380,7 @@ class RewardTrainer:
             "lr": self.schedule(max(st["step"] - 1, 0)),  # the rate of the most recent update
             "train_loss": train_loss, "train_accuracy": train_acc,
             "val_loss": val["loss"], "val_accuracy": val["accuracy"], "val_ece": val["ece"],
-            "val_n": val["n"], "val_n_nontie": val["n_nontie"],
+            "val_n": val["n"], "val_n_nontie": val["n_nontie"], "val_tie_share": val["tie_share"],
             "steps_per_s": timer_steps / timer_s if timer_s > 0 else float("nan"),
             "wall_s": time.perf_counter() - st["_wall0"] + st["wall_before"],
             "is_best": bool(improved and epoch > 0),

@@ -1,0 +1,153 @@
+"""Several pipeline runs as one study: tasks × reward normalisations (Table 1, docs/results.md).
+
+A study config is TOML with a `[common]` table (any `ptrl pipeline` config), one `[tasks.<name>]`
+table per task holding the keys that differ (task, dataset.path, teacher.spec, ...), and optionally
+`[study] normalize = [...]`, the `relabel.normalize` methods to compare. Every (task, method) cell
+is an ordinary resumable pipeline run in OUT/<task>/<normalisation>/. A task's later cells start as
+a copy of its first cell's folder, so queries, labels and trained reward models are shared and the
+stage keys re-run only relabelling, IQL and evaluation. Running a study again resumes it.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import shutil
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ptrl.errors import ConfigError
+from ptrl.io import write_text_atomic
+from ptrl.pipeline import PipelineConfig, apply_override, config_from_dict, run_pipeline
+from ptrl.relabel.normalize import DEFAULT_METHOD, check_method
+
+
+@dataclasses.dataclass
+class Study:
+    """A parsed study config: one PipelineConfig per (task, normalisation)."""
+
+    path: Path
+    tasks: dict[str, dict[str, Any]]
+    common: dict[str, Any]
+    normalize: list[str]
+
+    def config(self, task: str, normalize: str) -> PipelineConfig:
+        data = _merge(self.common, self.tasks[task])
+        data.setdefault("relabel", {})["normalize"] = normalize
+        config = config_from_dict(data, file=self.path)
+        config.base_dir = str(self.path.resolve().parent)
+        return config.validate(file=self.path)
+
+
+def load_study(path: str | Path, overrides: Sequence[str] = (), normalize: Sequence[str] | None = None,
+               tasks: Sequence[str] | None = None) -> Study:
+    """Read and validate a study config; `overrides` ("key=value") apply to every cell."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ConfigError(f"cannot read the study config ({exc.strerror})", file=path) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML ({exc})", file=path) from None
+    unknown = sorted(set(raw) - {"common", "tasks", "study"})
+    if unknown:
+        raise ConfigError("unknown top-level table", file=path, field=unknown[0],
+                          expected="[common], [tasks.<name>] and [study]")
+    if not isinstance(raw.get("tasks"), dict) or not raw["tasks"]:
+        raise ConfigError("a study needs at least one task", file=path, field="tasks",
+                          expected="[tasks.<name>] tables")
+    common = copy.deepcopy(raw.get("common", {}))
+    for item in overrides:
+        apply_override(common, item, path)
+    all_tasks = raw["tasks"]
+    chosen = list(tasks) if tasks else list(all_tasks)
+    missing = [t for t in chosen if t not in all_tasks]
+    if missing:
+        raise ConfigError("unknown task of the study", file=path, field="--tasks", found=missing[0],
+                          expected=f"one of {sorted(all_tasks)}")
+    settings = raw.get("study", {})
+    methods = list(normalize) if normalize else list(settings.get("normalize", [DEFAULT_METHOD]))
+    for m in methods:
+        check_method(m, field="study.normalize")
+    study = Study(path, {t: all_tasks[t] for t in chosen}, common, methods)
+    for t in chosen:  # fail now, not after hours of the first cells
+        study.config(t, methods[0])
+    return study
+
+
+def run_study(study: Study, out: str | Path, log: Callable[[str], None] | None = None) -> str:
+    """Run (or resume) every cell, normalisation by normalisation; returns the study table."""
+    out = Path(out)
+    say = log or (lambda m: None)
+    first_norm = study.normalize[0]
+    for norm in study.normalize:  # every task at one normalisation before the next
+        for task in study.tasks:
+            run_dir = out / task / norm
+            first = out / task / first_norm
+            if norm != first_norm and not run_dir.exists() and first.exists():
+                shutil.copytree(first, run_dir, ignore=shutil.ignore_patterns("report.html", "report_files"))
+            say(f"== {task} / {norm} → {run_dir}")
+            run_pipeline(study.config(task, norm), run_dir, log=log)
+    return write_study_table(study, out)
+
+
+def cell_rows(run_dir: Path) -> list[dict[str, Any]]:
+    """One row per finished (method, seed) of a pipeline run: score, episode length, reward stats, accuracy."""
+    rows = []
+    for res in sorted(Path(run_dir).glob("evaluate/*/seed*/done.json")):
+        method, seed = res.parts[-3], res.parts[-2]
+        info = json.loads(res.read_text())["info"]
+        rel = json.loads((run_dir / f"relabel/{method}/{seed}/done.json").read_text())["info"]
+        reward = run_dir / f"reward/{method}/{seed}/done.json"
+        acc = json.loads(reward.read_text())["info"] if reward.exists() else {}
+        rows.append({"method": method, "seed": seed, "score": info["normalized_mean"],
+                     "length": info.get("length_mean"), "reward_mean": rel["mean"], "reward_min": rel["min"],
+                     "accuracy": acc.get("heldout_accuracy"), "tie_share": acc.get("heldout_tie_share"),
+                     "loss": acc.get("heldout_loss")})
+    return rows
+
+
+def mean_std(values: Sequence[float | None], digits: int = 1) -> str:
+    """'m ± s' over the values that exist (population std, as the pipeline's table), '—' if none."""
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    return "—" if v.size == 0 else f"{v.mean():.{digits}f} ± {v.std():.{digits}f}"
+
+
+def write_study_table(study: Study, out: str | Path) -> str:
+    """OUT/study.md: the IQL table per (task, normalisation, method) and the reward models' held-out metrics."""
+    out = Path(out)
+    lines = ["| task | rewards | method | D4RL score | episode length | reward mean | reward min | seeds |",
+             "|---|---|---|---|---|---|---|---|"]
+    acc = ["| task | method | held-out accuracy (non-ties) | tie share | held-out loss (all labels) | seeds |",
+           "|---|---|---|---|---|---|"]
+    for task in study.tasks:
+        for norm in study.normalize:
+            rows = cell_rows(out / task / norm)
+            for method in sorted({r["method"] for r in rows}, key=lambda m: (m != "task-reward", m)):
+                if method == "task-reward" and norm != study.normalize[0]:
+                    continue  # the same runs in every normalisation's folder
+                rs = [r for r in rows if r["method"] == method]
+                label = "task reward (IQL recipe)" if method == "task-reward" else norm
+                lines.append(f"| {task} | {label} | {method} | {mean_std([r['score'] for r in rs])} | "
+                             f"{mean_std([r['length'] for r in rs], 0)} | "
+                             f"{mean_std([r['reward_mean'] for r in rs], 3)} | "
+                             f"{mean_std([r['reward_min'] for r in rs], 3)} | {len(rs)} |")
+                if norm == study.normalize[0] and method != "task-reward":
+                    acc.append(f"| {task} | {method} | {mean_std([r['accuracy'] for r in rs], 3)} | "
+                               f"{mean_std([r['tie_share'] for r in rs], 3)} | "
+                               f"{mean_std([r['loss'] for r in rs], 3)} | {len(rs)} |")
+    text = "\n".join(lines) + "\n\nReward models on the held-out queries:\n\n" + "\n".join(acc) + "\n"
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "study.md", text)
+    return text
+
+
+def _merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(dict(base))
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), Mapping) else copy.deepcopy(v)
+    return out
