@@ -906,7 +906,7 @@ def _task_reward(ds: Any, task: Any) -> np.ndarray:
     from ptrl.relabel.normalize import normalize
 
     if task.domain in ("locomotion", "maze2d"):
-        return normalize(ds.rewards, ds, "locomotion", max_episode_steps=1000, final=False)
+        return normalize(ds.rewards, ds, "locomotion", max_episode_steps=1000, method="official", final=False)
     if task.domain == "antmaze":
         return (ds.rewards - 1.0).astype(np.float32)
     return ds.rewards.astype(np.float32)

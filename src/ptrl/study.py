@@ -95,15 +95,33 @@ def run_study(study: Study, out: str | Path, log: Callable[[str], None] | None =
     return write_study_table(study, out)
 
 
-def cell_rows(run_dir: Path) -> list[dict[str, Any]]:
-    """One row per finished (method, seed) of a pipeline run: score, episode length, reward stats, accuracy."""
+def cell_rows(run_dir: Path, config: PipelineConfig | None = None) -> list[dict[str, Any]]:
+    """One row per finished (method, seed) of a pipeline run: score, episode length, reward stats, accuracy.
+
+    With `config`, only its methods and seeds count, and only runs whose rewards were normalised
+    with its `relabel.normalize` (a cell copied from another normalisation may hold others).
+    """
     rows = []
     for res in sorted(Path(run_dir).glob("evaluate/*/seed*/done.json")):
         method, seed = res.parts[-3], res.parts[-2]
         info = json.loads(res.read_text())["info"]
-        rel = json.loads((run_dir / f"relabel/{method}/{seed}/done.json").read_text())["info"]
+        rel_done = json.loads((run_dir / f"relabel/{method}/{seed}/done.json").read_text())
+        rel = rel_done["info"]
+        if config is not None:
+            if method not in config.methods or int(seed.removeprefix("seed")) not in config.seeds:
+                continue
+            used = rel_done.get("inputs", {}).get("normalize")
+            if method != "task-reward" and used not in (config.relabel.normalize, None):
+                continue
+            iql = json.loads((run_dir / f"iql/{method}/{seed}/done.json").read_text())
+            if iql.get("inputs", {}).get("relabel") != rel_done.get("key"):
+                continue  # evaluated on other rewards than the relabel stage now holds
         reward = run_dir / f"reward/{method}/{seed}/done.json"
         acc = json.loads(reward.read_text())["info"] if reward.exists() else {}
+        if acc and acc.get("heldout_tie_share") is None:  # runs from before the key existed: the teacher's counts
+            counts = json.loads((run_dir / "teacher/done.json").read_text())["info"].get("heldout", {})
+            n = sum(counts.get(k, 0) for k in ("first", "second", "equal"))
+            acc["heldout_tie_share"] = counts.get("equal", 0) / n if n else None
         rows.append({"method": method, "seed": seed, "score": info["normalized_mean"],
                      "length": info.get("length_mean"), "reward_mean": rel["mean"], "reward_min": rel["min"],
                      "accuracy": acc.get("heldout_accuracy"), "tie_share": acc.get("heldout_tie_share"),
@@ -126,7 +144,7 @@ def write_study_table(study: Study, out: str | Path) -> str:
            "|---|---|---|---|---|---|"]
     for task in study.tasks:
         for norm in study.normalize:
-            rows = cell_rows(out / task / norm)
+            rows = cell_rows(out / task / norm, study.config(task, norm))
             for method in sorted({r["method"] for r in rows}, key=lambda m: (m != "task-reward", m)):
                 if method == "task-reward" and norm != study.normalize[0]:
                     continue  # the same runs in every normalisation's folder

@@ -59,3 +59,21 @@ def test_html_table_escapes_and_shows_cells():
 def test_missing_grouping_key_names_it():
     with pytest.raises(ConfigError, match="field 'task'"):
         summarize([{"method": "pt", "score": 1.0}], "score")
+
+
+def test_episode_length_check_flags_agents_that_fall_early():
+    import types
+
+    from ptrl.analysis.checks import episode_length_checks
+
+    def run(method, seed, length):
+        return types.SimpleNamespace(method=method, seed=seed, evaluate={"info": {"length_mean": length}})
+
+    runs = [run("task-reward", 0, 400.0), run("pt", 0, 21.0), run("mr", 0, 380.0), run("nmr", 0, None)]
+    checks = episode_length_checks(runs, dataset_length=136.8)
+    assert checks[("pt", 0)] == (False, "falls early: 21 steps vs 400 (the task-reward agent's length)")
+    assert checks[("mr", 0)][0] and checks[("task-reward", 0)][0]
+    assert checks[("nmr", 0)] == (True, "no reference length")
+    # without a task-reward run the dataset's mean episode length is the reference
+    alone = episode_length_checks(runs[1:3], dataset_length=136.8)
+    assert alone[("pt", 0)] == (False, "falls early: 21 steps vs 137 (the dataset's mean episode length)")

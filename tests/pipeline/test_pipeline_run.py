@@ -152,6 +152,9 @@ def test_report_is_one_page_with_table_and_images(finished):
     assert page.count("src='data:image/png;base64,") >= 4  # accuracy, agreement, ≥ 2 Figure-3 panels
     assert "stores no MuJoCo state (qpos/qvel)" in page  # the synthetic data cannot be rendered
     assert "Rewards IQL trained on" in page and "<th>mean length</th>" in page
+    assert "<th>episode-length check</th>" in page  # every evaluated run is checked against the task-reward one
+    for row in ("IQL with task reward</b>: IQL for", "PT</b>: IQL for", "MR</b>: IQL for"):  # each row explained
+        assert row in page
     assert "<script" not in page and "http://" not in page and "https://" not in page  # self-contained
 
 

@@ -12,6 +12,7 @@ from ptrl.data import EpisodeDataset
 from ptrl.data.loaders import load_npz
 from ptrl.models import PreferenceTransformer, PTConfig
 from ptrl.relabel import normalize, relabel
+from ptrl.relabel.normalize import DEFAULT_METHOD
 
 
 @pytest.fixture()
@@ -47,6 +48,16 @@ def test_relabel_cli_npy_and_npz_match_library(tiny):
     np.testing.assert_allclose(out.rewards, normalize(expected, ds, "locomotion"), rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(out.observations, ds.observations)
     assert out.metadata["relabel_window"] == 8 and out.metadata["normalised_for"] == "locomotion"
+    assert out.metadata["normalisation"] == DEFAULT_METHOD
+
+    res = runner.invoke(app, ["relabel", str(tmp / "ckpt"), str(tmp / "d.npz"), "--out", str(tmp / "off.npy"),
+                              "--task", "hopper", "--normalize", "official", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    np.testing.assert_allclose(np.load(tmp / "off.npy"), normalize(expected, ds, "locomotion", method="official"),
+                               rtol=1e-5, atol=1e-5)
+    res = runner.invoke(app, ["relabel", str(tmp / "ckpt"), str(tmp / "d.npz"), "--out", str(tmp / "x.npy"),
+                              "--task", "hopper", "--normalize", "zscore", "--no-progress"])
+    assert res.exit_code != 0 and "field '--normalize': unknown reward normalisation" in str(res.exception or res.output)
 
 
 def test_relabel_cli_refuses_unknown_output_type(tiny):

@@ -166,14 +166,14 @@ def test_normalize_domains_and_paper_formula():
     r = ds.rewards.astype(np.float64)
     R = np.add.reduceat(r, ds.episode_starts)
     spread = R.max() - R.min()
-    np.testing.assert_allclose(normalize(r, ds, "adroit"), r / spread * 1000, rtol=1e-6)
-    np.testing.assert_allclose(normalize(r, ds, "robomimic", 500), r / spread * 500, rtol=1e-6)
-    np.testing.assert_allclose(normalize(r, ds, "maze2d", 300), r / spread * 300, rtol=1e-6)
-    np.testing.assert_allclose(normalize(r, ds, "locomotion"), r / spread * 1000 + 0.5, rtol=1e-6)
+    np.testing.assert_allclose(normalize(r, ds, "adroit", method="official"), r / spread * 1000, rtol=1e-6)
+    np.testing.assert_allclose(normalize(r, ds, "robomimic", 500, method="official"), r / spread * 500, rtol=1e-6)
+    np.testing.assert_allclose(normalize(r, ds, "maze2d", 300, method="official"), r / spread * 300, rtol=1e-6)
+    np.testing.assert_allclose(normalize(r, ds, "locomotion", method="official"), r / spread * 1000 + 0.5, rtol=1e-6)
     np.testing.assert_allclose(normalize(r, ds, "locomotion", formula="paper"), 1000 * (r - R.max()) / spread,
                                rtol=1e-6)
     # antmaze: every episode's return is shifted by exactly −R_min, so returns span [0, T] before the −1
-    out = normalize(r, ds, "antmaze", final=False).astype(np.float64)
+    out = normalize(r, ds, "antmaze", method="official", final=False).astype(np.float64)
     ret = np.add.reduceat(out, ds.episode_starts)
     assert abs(ret.min()) < 1e-3 and abs(ret.max() - 1000) < 1e-3
 
@@ -185,7 +185,7 @@ def test_normalize_errors():
     with pytest.raises(DataError, match="do not match the dataset"):
         normalize(ds.rewards[:-1], ds, "locomotion")
     with pytest.raises(DataError, match="all episode returns are equal"):
-        normalize(np.zeros(len(ds)), ds, "locomotion")
+        normalize(np.zeros(len(ds)), ds, "locomotion", method="official")
 
 
 def test_parallel_workers_give_the_same_rewards():

@@ -79,14 +79,14 @@ def test_rewards_match(golden, name, model, mode, diff, path):
 def test_normalize_matches(golden, src, domain):
     z, ds = golden["z"], golden["ds"]
     r = z[f"rewards/{src}"]
-    close(normalize(r, ds, domain, final=False), z[f"norm/{src}/{domain}_normalize"])
-    close(normalize(r, ds, domain), z[f"norm/{src}/{domain}_final"])  # what IQL trains on
+    close(normalize(r, ds, domain, method="official", final=False), z[f"norm/{src}/{domain}_normalize"])
+    close(normalize(r, ds, domain, method="official"), z[f"norm/{src}/{domain}_final"])  # what IQL trains on
 
 
 def test_normalize_of_our_relabelling(golden):
     """End to end: our rewards through our normaliser land on the official final rewards."""
     z, ds = golden["z"], golden["ds"]
-    close(normalize(relabel(golden["pt"], ds, H), ds, "locomotion"), z["norm/pt_last/locomotion_final"])
+    close(normalize(relabel(golden["pt"], ds, H), ds, "locomotion", method="official"), z["norm/pt_last/locomotion_final"])
 
 
 @pytest.mark.parametrize("segment", ["1", "2"])

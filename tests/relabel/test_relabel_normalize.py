@@ -24,7 +24,6 @@ def test_official_locomotion_keeps_the_offset_of_r_hat():
     # r̂ / 7 · 1000 + 0.5: a negative r̂ stays negative
     want = np.array([-1000 / 7 + 0.5, -3000 / 7 + 0.5, 2000 / 7 + 0.5, 0.5, 1000 / 7 + 0.5])
     np.testing.assert_allclose(normalize(R, two_episodes(), "locomotion", method="official"), want, rtol=1e-6)
-    np.testing.assert_allclose(normalize(R, two_episodes(), "locomotion"), want, rtol=1e-6)  # the default method
 
 
 def test_paper_formula():
@@ -65,6 +64,12 @@ def test_minmax_does_not_depend_on_the_offset_of_r_hat_and_shifted_stays_non_neg
     assert normalize(R + 17.0, ds, "locomotion", method="shifted").min() == 0.0
     assert not np.allclose(normalize(R + 17.0, ds, "locomotion", method="official"),
                            normalize(R, ds, "locomotion", method="official"))
+
+
+def test_default_method_is_the_measured_one():
+    # docs/results.md: the method the normalisation study chose; the golden-matched code is one key away
+    np.testing.assert_array_equal(normalize(R, two_episodes(), "locomotion"),
+                                  normalize(R, two_episodes(), "locomotion", method=DEFAULT_METHOD))
 
 
 def test_bad_method_and_constant_rewards():

@@ -36,3 +36,34 @@ def episode_length_checks(runs: Sequence[Any], dataset_length: float | None) -> 
         else:
             out[(r.method, r.seed)] = (True, f"ok: {length:.0f} steps vs {ref:.0f} ({what} length)")
     return out
+
+
+_MODEL_NAMES = {"pt": "Preference Transformer (causal transformer + preference attention, non-Markovian)",
+                "mr": "MR (an MLP on one transition: a Markovian reward)",
+                "nmr": "NMR (an LSTM over the segment: non-Markovian, no attention)"}
+
+
+def method_notes(runs: Sequence[Any], config: dict[str, Any]) -> list[tuple[str, str]]:
+    """(method, one sentence saying what its results column is) for each method of the run."""
+    teacher = (config.get("teacher") or {}).get("spec") or "the given preferences"
+    queries = config.get("queries") or {}
+    relabel = config.get("relabel") or {}
+    norm = relabel.get("normalize", "official")
+    if isinstance(norm, bool):
+        norm = "official" if norm else "none"
+    steps = (config.get("iql") or {}).get("steps")
+    notes = []
+    for method in dict.fromkeys(r.method for r in runs):
+        if method == "task-reward":
+            notes.append((method, f"IQL for {steps} steps on the dataset's true reward, scaled as the IQL recipe does "
+                                  "(r · 1000 / (R_max − R_min) on locomotion): the reference a learned reward "
+                                  "should approach."))
+            continue
+        accs = [r.reward["info"].get("heldout_accuracy") for r in runs
+                if r.method == method and r.reward and r.reward["info"].get("heldout_accuracy") is not None]
+        acc = f"; held-out accuracy on non-tie labels {sum(accs) / len(accs):.3f}" if accs else ""
+        notes.append((method, f"IQL for {steps} steps on the rewards of {_MODEL_NAMES.get(method, method)}, trained "
+                              f"on {queries.get('num_queries', '?')} queries of H = {queries.get('segment_length', '?')} "
+                              f"labelled by {teacher}{acc}; every transition relabelled and normalised with "
+                              f"'{norm}'."))
+    return notes

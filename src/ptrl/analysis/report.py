@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ptrl.analysis import plots
-from ptrl.analysis.checks import episode_length_checks
+from ptrl.analysis.checks import episode_length_checks, method_notes
 from ptrl.analysis.tables import METHOD_LABELS, summarize, to_html
 from ptrl.errors import DataError
 from ptrl.io import write_text_atomic
@@ -60,8 +60,8 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments
     runs = _collect_runs(run_dir, config)
 
     dataset_length = ((manifest.get("fingerprints") or {}).get("dataset_summary") or {}).get("episode_length", {})
-    sections = [_results(runs, config.get("task", ""), dataset_length.get("mean")), _overview(run_dir, manifest, runs), _curves(run_dir, runs, config),
-                _accuracy(runs)]
+    sections = [_results(runs, config, dataset_length.get("mean")), _overview(run_dir, manifest, runs),
+                _curves(run_dir, runs, config), _accuracy(runs)]
     log("report: agreement and segment figures")
     sections += _models_on_segments(run_dir, manifest, runs, segments, video, rep.get("video_size", 256), log)
     page = render_page(f"ptrl report — {config.get('name', run_dir.name)}", sections)
@@ -173,7 +173,8 @@ def _records(runs: Sequence[_Run], task: str = "") -> list[dict[str, Any]]:
     return recs
 
 
-def _results(runs: Sequence[_Run], task: str = "", dataset_length: float | None = None) -> Section:
+def _results(runs: Sequence[_Run], config: Mapping[str, Any], dataset_length: float | None = None) -> Section:
+    task = config.get("task", "")
     recs = _records(runs, "score")
     score = summarize(recs, "normalized_score")
     raw = summarize([{**r, "task": "raw return"} for r in recs], "return")
@@ -184,6 +185,9 @@ def _results(runs: Sequence[_Run], task: str = "", dataset_length: float | None 
              "reference scores of D4RL's v2 tasks, an approximation on v5); second row: raw episode return. "
              "Each cell is mean ± standard deviation (ddof = 1) over seeds of the final deterministic "
              "evaluation; hover a cell for the per-seed values. The numbers are what this run measured.</p>")
+    body += "<ul class='note'>" + "".join(
+        f"<li><b>{html.escape(METHOD_LABELS.get(m, m))}</b>: {html.escape(text)}</li>"
+        for m, text in method_notes(runs, dict(config))) + "</ul>"
     evals = [r for r in runs if r.evaluate]
     if evals:
         body += ("<table class='results'><thead><tr><th>run</th><th>episodes</th><th>mean length</th>"

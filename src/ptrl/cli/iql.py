@@ -27,9 +27,10 @@ def train_iql_command(
     out: Path = typer.Option(..., "--out", "-o", help="Run folder (logs, checkpoint.pt, agent.safetensors). "
                                                       "Re-running with the same folder resumes."),
     seed: int = typer.Option(0, help="Seed of network init, batch sampling, dropout and evaluation episodes."),
-    normalize: str = typer.Option("auto", help="'auto': relabelled rewards get ptrl.relabel.normalize (the PT "
-                                               "code's per-domain scale), task rewards the IQL recipe "
-                                               "(locomotion ×1000/(R_max−R_min), antmaze −1); 'none': as given."),
+    normalize: str = typer.Option("auto", help="'auto': relabelled rewards get ptrl.relabel.normalize's default "
+                                               "(minmax, docs/results.md), task rewards the IQL recipe "
+                                               "(locomotion ×1000/(R_max−R_min), antmaze −1); for relabelled "
+                                               "rewards also official | shifted | paper | minmax; 'none': as given."),
     eval_every: int = typer.Option(5000, "--eval-every", help="Evaluate every k steps (official MuJoCo: 5000; "
                                                               "0 = only at the end)."),
     eval_episodes: int = typer.Option(10, "--eval-episodes", help="Episodes per evaluation (official: 10; "
@@ -57,8 +58,14 @@ def train_iql_command(
     torch.set_num_threads(threads)
     spec = get_task(task)
     ds = load_dataset(dataset)
-    if normalize not in ("auto", "none"):
-        raise ConfigError("unknown normalisation", field="--normalize", found=normalize, expected="'auto' or 'none'")
+    from ptrl.relabel.normalize import DEFAULT_METHOD, METHODS
+
+    if normalize not in ("auto", *METHODS):
+        raise ConfigError("unknown normalisation", field="--normalize", found=normalize,
+                          expected=f"'auto' or one of {list(METHODS)}")
+    if rewards is None and normalize not in ("auto", "none"):
+        raise ConfigError("this normalisation is for relabelled rewards", field="--normalize", found=normalize,
+                          expected="--rewards FILE as well, or 'auto' / 'none' for the task reward")
     if rewards is not None:
         try:
             r = np.load(rewards)
@@ -66,13 +73,14 @@ def train_iql_command(
             raise DataError(f"cannot read rewards ({exc})", file=rewards, expected="a .npy array") from exc
         if r.shape != (len(ds),):
             raise DataError("rewards do not match the dataset", file=rewards, found=r.shape, expected=f"({len(ds)},)")
-        if normalize == "auto":
+        if normalize != "none":
             from ptrl.relabel.normalize import normalize as relabel_normalize
 
-            if spec.domain not in ("locomotion", "antmaze", "adroit", "robomimic"):
+            method = DEFAULT_METHOD if normalize == "auto" else normalize
+            if method in ("official", "paper") and spec.domain not in ("locomotion", "antmaze", "adroit", "robomimic"):
                 raise ConfigError("no PT normalisation for this domain; pass --normalize none", field="--task",
                                   found=spec.domain)
-            r = relabel_normalize(r, ds, spec.domain, spec.max_episode_steps)
+            r = relabel_normalize(r, ds, spec.domain, spec.max_episode_steps, method=method)
     else:
         r = normalize_true_rewards(ds, spec.domain) if normalize == "auto" else ds.rewards
     ds = ds.with_rewards(r)

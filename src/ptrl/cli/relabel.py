@@ -25,9 +25,12 @@ def relabel_command(
                                           "'mean': masked mean of r̂ over the window."),
     diff: bool = typer.Option(False, "--diff/--no-diff", help="Subtract the same quantity for the window's "
                                                               "first H−1 steps (the official use_diff)."),
-    domain: str = typer.Option(None, help="Also normalise for IQL as the official code does per domain: "
+    domain: str = typer.Option(None, help="Also normalise for IQL, for this domain: "
                                           "locomotion | antmaze | adroit | robomimic | maze2d "
                                           "(or give --task to take the task's domain)."),
+    normalize: str = typer.Option(None, "--normalize", help="How to normalise when a domain or task is given: "
+                                                             "minmax (the default, docs/results.md) | official "
+                                                             "(the authors' per-domain code) | shifted | paper | none."),
     task: str = typer.Option(None, help="Task name (e.g. hopper); sets the domain and episode limit."),
     flatten: str = typer.Option("none", help="Row layout for .hdf5 datasets: none | d4rl-qlearning | "
                                              "d4rl-qlearning-antmaze."),
@@ -43,11 +46,17 @@ def relabel_command(
     from ptrl.checkpoint import load_reward_model
     from ptrl.data.loaders import load_dataset, save_npz
     from ptrl.envs import get_task
-    from ptrl.relabel import normalize, relabel, window_from_checkpoint
+    from ptrl.relabel import normalize as normalize_rewards
+    from ptrl.relabel import relabel, window_from_checkpoint
+    from ptrl.relabel.normalize import DEFAULT_METHOD, check_method
 
     if out.suffix.lower() not in (".npy", ".npz"):
         raise ConfigError("unsupported output type", field="--out", found=out.suffix or "(no suffix)",
                           expected=".npy (rewards) or .npz (dataset)")
+    method = check_method(normalize or DEFAULT_METHOD, field="--normalize")
+    if normalize is not None and domain is None and task is None:
+        raise ConfigError("--normalize needs the domain", field="--normalize", found=normalize,
+                          expected="--task NAME or --domain DOMAIN as well")
     max_steps = 1000
     if task is not None:
         spec = get_task(task)
@@ -59,7 +68,7 @@ def relabel_command(
     window = window or window_from_checkpoint(checkpoint)
     rewards = relabel(model, ds, window, mode=mode, diff=diff, cache_dir=cache, progress=progress)
     if domain is not None:
-        rewards = normalize(rewards, ds, domain, max_episode_steps=max_steps)
+        rewards = normalize_rewards(rewards, ds, domain, max_episode_steps=max_steps, method=method)
     if out.suffix.lower() == ".npy":
         from ptrl.io import atomic_path
 
@@ -67,9 +76,11 @@ def relabel_command(
             np.save(tmp, rewards.astype(np.float32))
     else:
         meta = {**dict(ds.metadata), "relabelled_by": str(checkpoint), "relabel_mode": mode,
-                "relabel_diff": diff, "relabel_window": window, "normalised_for": domain}
+                "relabel_diff": diff, "relabel_window": window, "normalised_for": domain,
+                "normalisation": method if domain is not None else None}
         save_npz(ds.with_rewards(rewards).replace(metadata=meta), out)
     typer.echo(json.dumps({"out": str(out), "transitions": int(rewards.shape[0]), "window": window,
                            "mode": mode, "diff": diff, "domain": domain,
+                           "normalisation": method if domain is not None else None,
                            "reward": {"mean": float(rewards.mean()), "std": float(rewards.std()),
                                       "min": float(rewards.min()), "max": float(rewards.max())}}, indent=2))

@@ -49,13 +49,15 @@ def normalize(
     domain: Domain,
     max_episode_steps: int = 1000,
     *,
-    method: Method = "official",
+    method: Method = DEFAULT_METHOD,
     final: bool = True,
     formula: Literal["code", "paper"] = "code",
 ) -> np.ndarray:
     """Normalised rewards (N,) float32 for IQL; see the module docstring for the formulas.
 
-    `method` picks the formula; `formula="paper"` is the older spelling of `method="paper"`.
+    `method` picks the formula (default `DEFAULT_METHOD`; `method="official"` is the authors' code, the
+    one the golden fixtures check); `final` applies to "official" only; `formula="paper"` is the
+    older spelling of `method="paper"`.
     """
     if domain not in DOMAINS:
         raise ConfigError("unknown normalisation domain", field="domain", found=domain, expected=f"one of {DOMAINS}")

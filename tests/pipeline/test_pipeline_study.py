@@ -1,0 +1,77 @@
+"""`ptrl study`: (task, normalisation) cells share labels and reward models; the table counts each cell's own runs."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ptrl.errors import ConfigError
+from ptrl.study import load_study, run_study
+
+from test_pipeline_run import tiny_config, tiny_dataset
+
+
+def write_study(tmp_path: Path) -> Path:
+    data = tiny_dataset(tmp_path / "d.npz")
+    common = tiny_config(data, **{"report.video": False, "methods": ["task-reward", "mr"]})
+    common.pop("task")
+    path = tmp_path / "study.toml"
+    path.write_text(f"""
+[study]
+normalize = ["minmax", "official"]
+
+[common]
+{_toml(common)}
+
+[tasks.a]
+task = "hopper"
+
+[tasks.b]
+task = "walker2d"
+dataset = {{ path = "{data}" }}
+""")
+    return path
+
+
+def _toml(d: dict, prefix: str = "") -> str:
+    """Enough TOML for the tiny config: scalars and lists inline, tables as [common.x]."""
+    scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+    out = [f"{k} = {json.dumps(v)}" for k, v in scalars.items()]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.append(f"[common.{prefix}{k}]")
+            out.append(_toml(v, f"{prefix}{k}."))
+    return "\n".join(out)
+
+
+def test_study_shares_reward_models_and_tables_each_cell(tmp_path):
+    path = write_study(tmp_path)
+    study = load_study(path, tasks=["a"])
+    out = tmp_path / "out"
+    text = run_study(study, out)
+    first, second = out / "a" / "minmax", out / "a" / "official"
+    same = json.loads((first / "reward/mr/seed0/done.json").read_text())
+    assert json.loads((second / "reward/mr/seed0/done.json").read_text())["finished_at"] == same["finished_at"]
+    rel = [json.loads((d / "relabel/mr/seed0/done.json").read_text()) for d in (first, second)]
+    assert [r["inputs"]["normalize"] for r in rel] == ["minmax", "official"]
+    assert np.load(first / "relabel/mr/seed0/rewards.npy").min() == 0.0  # min-max: [0, 1]
+    assert np.load(first / "relabel/mr/seed0/rewards.npy").max() == pytest.approx(1.0)
+    rows = [line for line in text.split("Reward models")[0].splitlines() if line.startswith("| a |")]
+    assert [r.split("|")[2].strip() for r in rows] == ["task reward (IQL recipe)", "minmax", "official"]
+    assert (out / "study.md").read_text() == text
+
+
+def test_study_config_errors(tmp_path):
+    path = write_study(tmp_path)
+    with pytest.raises(ConfigError, match="field '--tasks': unknown task of the study"):
+        load_study(path, tasks=["c"])
+    with pytest.raises(ConfigError, match="field 'study.normalize': unknown reward normalisation"):
+        load_study(path, normalize=["zscore"])
+    with pytest.raises(ConfigError, match="field 'iql.stepz': unknown key"):
+        load_study(path, overrides=["iql.stepz=3"])
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[common]\nname = 'x'\n")
+    with pytest.raises(ConfigError, match="field 'tasks': a study needs at least one task"):
+        load_study(bad)
