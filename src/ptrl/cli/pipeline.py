@@ -61,7 +61,8 @@ def demo(
     set_: list[str] = typer.Option([], "--set", help="Override a config key, e.g. --set iql.steps=5000."),
 ) -> None:
     """A small but real end-to-end job (about 15 minutes on 2 CPU cores): Hopper data, a human-like scripted
-    teacher, PT and MR reward models, relabelling, a short IQL run each, evaluation in MuJoCo, HTML report."""
+    teacher, PT, MR and NMR reward models, relabelling, a short IQL run each (and one on the task reward),
+    evaluation in MuJoCo, HTML report."""
     from ptrl.pipeline import load_config
 
     path = config or CONFIGS_DIR / "demo.toml"
