@@ -125,7 +125,9 @@ def label_scripted(
     teacher: str = typer.Option("oracle", "--teacher", help=(
         "Teacher spec: oracle | oracle:ties=equal | oracle:domain=antmaze | stochastic:beta=B | myopic:gamma=G | "
         "mistake:eps=E | skip:eps=E | equal:eps=E | bpref:beta=..,gamma=..,eps_mistake=..,eps_skip=..,eps_equal=.. | "
-        "hopper-human | walker2d-human | antmaze-human | pointmaze-human (these take :tie_margin=M). See docs/data.md.")),
+        "hopper-human | walker2d-human | antmaze-human | pointmaze-human (ties: :tie_frac=F relative to the spread of "
+        "the scores, the calibrated default for hopper/walker2d; :ties=absolute or :tie_margin=M a fixed margin). "
+        "See docs/data.md.")),
     out: Path = typer.Option(..., "--out", help="Output preference file (.npz, ptrl schema v1)."),
     seed: int = typer.Option(0, "--seed", help="Seed for random teachers (stochastic, mistake)."),
     flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),

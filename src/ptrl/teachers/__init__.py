@@ -1,13 +1,13 @@
 """Scripted teachers: the official oracle, the B-Pref family and human-like criterion teachers.
 
 `make_teacher(spec)` builds any of them from a string ("oracle", "oracle:ties=equal",
-"stochastic:beta=0.01", "bpref:gamma=0.9,eps_mistake=0.1", "hopper-human:tie_margin=0.1", ...).
+"stochastic:beta=0.01", "bpref:gamma=0.9,eps_mistake=0.1", "hopper-human:tie_frac=0.2", ...).
 """
 from ptrl.teachers.base import Teacher
 from ptrl.teachers.bpref import BPrefTeacher
-from ptrl.teachers.criteria import CriterionTeacher, human_teacher, locomotion_score, maze_score
+from ptrl.teachers.criteria import CriterionTeacher, calibrate_tie_frac, human_teacher, locomotion_score, maze_score
 from ptrl.teachers.oracle import OracleTeacher
 from ptrl.teachers.spec import available_teachers, make_teacher, parse_spec, register_teacher
 
-__all__ = ["BPrefTeacher", "CriterionTeacher", "OracleTeacher", "Teacher", "available_teachers", "human_teacher",
-           "locomotion_score", "make_teacher", "maze_score", "parse_spec", "register_teacher"]
+__all__ = ["BPrefTeacher", "CriterionTeacher", "OracleTeacher", "Teacher", "available_teachers", "calibrate_tie_frac",
+           "human_teacher", "locomotion_score", "make_teacher", "maze_score", "parse_spec", "register_teacher"]

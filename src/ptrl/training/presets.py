@@ -1,7 +1,8 @@
 """Named model + training settings: `paper`, `official` and `cpu`, for each of pt, mr, nmr.
 
 - `paper`: the network sizes and optimiser the paper states (App. C): PT d = 256, 1 layer, 4 heads,
-  dropout 0.1, batch 256, 10k gradient steps, AdamW lr 1e-4, betas (0.9, 0.99), wd 1e-4, linear
+  dropout 0.1, the fast attention path (the exact path's function, fewer operations; checkpoints
+  load with either), batch 256, 10k gradient steps, AdamW lr 1e-4, betas (0.9, 0.99), wd 1e-4, linear
   warmup over 5 % of the steps then cosine decay. The paper names the peak (1e-4) but not the start
   or end of the schedule; ptrl keeps the official code's shape (start = end = peak / 10), so the
   schedule is 1e-5 → 1e-4 over the first 500 updates, then a cosine back to 1e-5 at update 10 000.
@@ -54,10 +55,11 @@ PRESETS: dict[tuple[str, str], Preset] = {
     ("pt", "paper"): Preset(
         "pt", "paper",
         {"embed_dim": 256, "n_layer": 1, "n_head": 4, "pref_attn_dim": 256,
-         "embd_dropout": 0.1, "attn_dropout": 0.1, "resid_dropout": 0.1},
+         "embd_dropout": 0.1, "attn_dropout": 0.1, "resid_dropout": 0.1, "attention": "fast"},
         TrainConfig(optimizer="adamw", lr=1e-5, lr_peak=1e-4, lr_end=1e-5, warmup_fraction=0.05,
                     beta1=0.9, beta2=0.99, weight_decay=1e-4, max_steps=_PAPER_STEPS, batch_size=256),
-        "paper App. C; schedule start/end = peak/10 (not stated in the paper, the code's shape)"),
+        "paper App. C; schedule start/end = peak/10 (not stated in the paper, the code's shape); the fast "
+        "attention path (the same function as the exact one, ~1.7x faster per step; docs/fidelity.md M6)"),
     ("mr", "paper"): Preset(
         "mr", "paper", {"hidden": (256, 256)},
         TrainConfig.for_model("mr", max_steps=_PAPER_STEPS), "paper: 2×256 MLP, lr 3e-4"),
