@@ -343,6 +343,17 @@ def test_cli_train_iql_then_evaluate(tmp_path):
                               "--eval-episodes", "1"])
     assert res.exit_code == 0, res.output
     assert "hopper after 20 steps" in res.output
+    assert "rewards: relabelled, normalised with 'minmax' (mean 0.500, min 0.000, max 1.000)" in res.output
+    off = runner.invoke(app, ["train-iql", "--dataset", str(tmp_path / "tiny.npz"), "--rewards", str(tmp_path / "r.npy"),
+                              "--task", "hopper", "--steps", "1", "--out", str(tmp_path / "off"), "--eval-every", "0",
+                              "--eval-episodes", "0", "--normalize", "official"])
+    assert off.exit_code == 0 and "normalised with 'official'" in off.output, off.output
+    bad = runner.invoke(app, ["train-iql", "--dataset", str(tmp_path / "tiny.npz"), "--task", "hopper", "--steps", "1",
+                              "--out", str(tmp_path / "x"), "--normalize", "minmax"])
+    assert bad.exit_code != 0 and "normalisation is for relabelled rewards" in str(bad.exception)
+    bad = runner.invoke(app, ["train-iql", "--dataset", str(tmp_path / "tiny.npz"), "--rewards", str(tmp_path / "r.npy"),
+                              "--task", "hopper", "--steps", "1", "--out", str(tmp_path / "x"), "--normalize", "zscore"])
+    assert bad.exit_code != 0 and "field '--normalize': unknown normalisation" in str(bad.exception)
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["iql"]["expectile"] == 0.7 and cfg["iql"]["max_steps"] == 20
     res = runner.invoke(app, ["evaluate", str(out), "--episodes", "1", "--json"])

@@ -81,9 +81,12 @@ def train_iql_command(
                 raise ConfigError("no PT normalisation for this domain; pass --normalize none", field="--task",
                                   found=spec.domain)
             r = relabel_normalize(r, ds, spec.domain, spec.max_episode_steps, method=method)
+        how = "not normalised" if normalize == "none" else f"relabelled, normalised with '{method}'"
     else:
         r = normalize_true_rewards(ds, spec.domain) if normalize == "auto" else ds.rewards
+        how = "task reward, " + ("the IQL recipe" if normalize == "auto" else "not normalised")
     ds = ds.with_rewards(r)
+    typer.echo(f"rewards: {how} (mean {float(np.mean(r)):.3f}, min {float(np.min(r)):.3f}, max {float(np.max(r)):.3f})")
     config = IQLConfig.for_domain(spec.domain, max_steps=steps, update_order=update_order, precision=precision)
     result = train_iql(ds, config, task=spec, out_dir=out, seed=seed, eval_every=eval_every or None,
                        eval_episodes=eval_episodes, resume=not no_resume, compile=compile)
