@@ -105,7 +105,10 @@ def cell_rows(run_dir: Path, config: PipelineConfig | None = None) -> list[dict[
     for res in sorted(Path(run_dir).glob("evaluate/*/seed*/done.json")):
         method, seed = res.parts[-3], res.parts[-2]
         info = json.loads(res.read_text())["info"]
-        rel_done = json.loads((run_dir / f"relabel/{method}/{seed}/done.json").read_text())
+        rel_path = run_dir / f"relabel/{method}/{seed}/done.json"
+        if not rel_path.exists():
+            continue
+        rel_done = json.loads(rel_path.read_text())
         rel = rel_done["info"]
         if config is not None:
             if method not in config.methods or int(seed.removeprefix("seed")) not in config.seeds:
@@ -113,8 +116,12 @@ def cell_rows(run_dir: Path, config: PipelineConfig | None = None) -> list[dict[
             used = rel_done.get("inputs", {}).get("normalize")
             if method != "task-reward" and used not in (config.relabel.normalize, None):
                 continue
-            iql = json.loads((run_dir / f"iql/{method}/{seed}/done.json").read_text())
-            if iql.get("inputs", {}).get("relabel") != rel_done.get("key"):
+            iql_path = run_dir / f"iql/{method}/{seed}/done.json"
+            if not iql_path.exists():
+                continue  # IQL is running again (for new rewards): the evaluation is stale
+            iql = json.loads(iql_path.read_text())
+            evaluated = json.loads(res.read_text()).get("inputs", {}).get("iql")
+            if iql.get("inputs", {}).get("relabel") != rel_done.get("key") or evaluated != iql.get("key"):
                 continue  # evaluated on other rewards than the relabel stage now holds
         reward = run_dir / f"reward/{method}/{seed}/done.json"
         acc = json.loads(reward.read_text())["info"] if reward.exists() else {}
