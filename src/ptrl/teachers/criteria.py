@@ -211,10 +211,8 @@ def human_teacher(name: str, tie_margin: float | None = None, ties: str | None =
         if frac is None:
             raise ConfigError("this teacher has no calibrated relative tie rule", field="ties", found="relative",
                               expected="tie_frac=F as well, or the absolute rule")
-        if tie_frac is not None and frac != h.tie_frac:
+        if frac != h.tie_frac:
             opts["tie_frac"] = frac
-        elif h.tie_frac is None:
-            opts["ties"] = "relative"
         return CriterionTeacher(fn, 0.0, name=name, options=opts, tie_frac=frac)
     margin = h.tie_margin if tie_margin is None else float(tie_margin)
     if tie_margin is None and h.tie_frac is not None:
