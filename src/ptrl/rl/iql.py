@@ -3,7 +3,7 @@
 One readable file in the CORL layout: config, dataset preparation, networks, the update, the
 training loop with checkpoints. Numerics follow the official IQL code that PT ships
 (`ikostrikov/implicit_q_learning`, `learner.py`, `critic.py`, `actor.py`, `policy.py`, `common.py`,
-`configs/*.py`; see ../shared/spec/pt_official.md §4.3):
+`configs/*.py`; docs/fidelity.md lists where ptrl departs from it):
 
 - V: expectile regression of min(Q1, Q2) of the *target* critic on V(s).
 - Q: TD regression on r + γ · mask · V(s'), with the V *just updated* in the same step

@@ -3,7 +3,7 @@
 Used to make D4RL-style datasets (`ptrl collect`) and, later, by PEBBLE (its rewards may come from
 the replay buffer after relabelling instead of from the environment).
 
-Each update follows Stable-Baselines3's order, the yardstick of ../shared/datasets: the critic
+Each update follows Stable-Baselines3's order, the yardstick SAC run behind the Hopper datasets (BENCHMARKS.md): the critic
 step first, then the actor loss on the *updated* critic, together with the temperature loss (α for
 both targets is read before its step, as SB3 does). Speed on a CPU comes from fewer Python/kernel
 calls per update, not from threads: twin critics are one batched ensemble (`EnsembleCritic`), the
@@ -167,7 +167,7 @@ class TrainConfig:
     """How long to train and what to record (the agent's own settings live in SACConfig)."""
 
     task: str = "hopper"
-    total_steps: int = 300_000           # the SB3 yardstick's budget (../shared/datasets/meta.json)
+    total_steps: int = 300_000           # the SB3 yardstick's budget (BENCHMARKS.md, SAC yardstick)
     seed: int = 0
     checkpoint_every: int = 10_000       # env steps; written at the next episode end
     eval_every: int = 0                  # env steps; 0 = no separate deterministic evaluation

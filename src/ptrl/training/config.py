@@ -2,7 +2,7 @@
 
 Sources: `JaxPref/new_preference_reward_main.py` (loop, eval, selection), `JaxPref/PrefTransformer.py`
 (PT optimiser and schedule), `JaxPref/MR.py` / `JaxPref/NMR.py` (baseline optimisers); see
-../shared/spec/pt_official.md §2. Use `TrainConfig.for_model(kind)` for the per-model official
+docs/training.md. Use `TrainConfig.for_model(kind)` for the per-model official
 optimiser, or `ptrl.training.presets` for the `paper` and `cpu` presets.
 """
 from __future__ import annotations

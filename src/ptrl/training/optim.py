@@ -1,7 +1,7 @@
 """Optimiser and learning-rate schedule built from a `TrainConfig`.
 
 torch.optim.AdamW is the optax.adamw update: p ← p − lr·(m̂/(√v̂ + eps) + wd·p), decay on every
-parameter and scaled by the scheduled lr (../shared/golden/README.md §4 `optim`). One parameter
+parameter and scaled by the scheduled lr (checked against the official optimiser's steps, docs/fidelity.md). One parameter
 group, so LayerNorm, biases and the timestep table decay too, as in the official code.
 """
 from __future__ import annotations
