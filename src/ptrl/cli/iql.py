@@ -39,9 +39,10 @@ def train_iql_command(
                                      help="'official' (V first, then actor and critic read the new V) or "
                                           "'joint' (CORL order, one backward, a little faster)."),
     threads: int = typer.Option(1, help="torch threads (1 is fastest per core for 256-wide MLPs)."),
-    precision: str = typer.Option("fp32", help="'fp32' (the official numerics) or 'bf16' (autocast for the "
-                                               "networks; targets, losses and Adam stay fp32; with --compile "
-                                               "about 1.6x faster on CPUs with bf16 instructions, BENCHMARKS.md)."),
+    precision: str = typer.Option("auto", help="'auto' (bf16 on CPUs with bf16 units, AMX or AVX512-BF16, "
+                                               "else fp32), 'fp32' (the official numerics) or 'bf16' (autocast "
+                                               "for the networks; targets, losses and Adam stay fp32; about 1.6x "
+                                               "faster with bf16 units, ~12x slower without, BENCHMARKS.md)."),
     compile: bool = typer.Option(False, "--compile", help="torch.compile the losses: ~15% faster updates "
                                                           "after ~1 min of compilation (worth it for long runs)."),
     no_resume: bool = typer.Option(False, "--no-resume", help="Start over even if the folder has a checkpoint."),

@@ -37,7 +37,7 @@ def train_reward(
     eval_every: int = typer.Option(None, "--eval-every", help="Evaluate every k epochs (official: 5)."),
     validation: str = typer.Option(None, help="'heldout' (a true 10% split, default) or 'train_tail' "
                                               "(the official code: last 10% of the training queries)."),
-    precision: str = typer.Option(None, help="'fp32' (default) or 'bf16' (CPU autocast for training)."),
+    precision: str = typer.Option(None, help="'fp32' (default), 'bf16' (CPU autocast for training) or 'auto' (bf16 where the CPU has bf16 units)."),
     threads: int = typer.Option(None, help="torch threads during training (default: torch's choice)."),
     flatten: str = typer.Option("none", help="Row layout for .hdf5 datasets: none | d4rl-qlearning | "
                                              "d4rl-qlearning-antmaze (must match how the preferences were made)."),

@@ -27,6 +27,8 @@ with fp32 master weights, gradients, Adam state and losses. The no-grad forwards
 targets (target critic → V's regression target and the AWR weights; V(s') in the TD target; the
 re-evaluated V in the official order) stay fp32, because exp(β · advantage) amplifies their
 rounding. Default "fp32" (the official numerics); see BENCHMARKS.md for speed and the learning check.
+`precision="auto"` is bf16 on CPUs with bf16 units (AMX / AVX512-BF16) and fp32 elsewhere, where
+emulated bf16 is ~12x slower than fp32 (`ptrl.precision`).
 """
 from __future__ import annotations
 
@@ -48,6 +50,7 @@ from torch.nn import functional as F
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.errors import CheckpointError, ConfigError, DataError, reject_unknown_fields
 from ptrl.io import atomic_path, write_json_atomic
+from ptrl.precision import PRECISIONS, resolve_precision
 
 CHECKPOINT_NAME = "checkpoint.pt"
 AGENT_WEIGHTS = "agent.safetensors"
@@ -78,7 +81,7 @@ class IQLConfig:
     log_std_max: float = 2.0
     action_clip: float = 1.0 - 1e-5   # D4RLDataset clips actions to ±(1 − 1e-5) (dataset_utils.py)
     update_order: str = "official"    # "official" (V first, as learner.py) or "joint" (CORL order, 1 backward)
-    precision: str = "fp32"           # "fp32" (official) or "bf16": trained nets' GEMMs in bf16 (see IQL)
+    precision: str = "fp32"           # "fp32" (official), "bf16" (trained nets' GEMMs in bf16, see IQL) or "auto"
     augment_prev_reward: bool = False  # paper appendix F: state ⊕ r̂_{t−1}
     goal_conditioned: bool = False    # mazes: state ⊕ dataset.goals (D4RL and the official code: False)
     domain: str = "locomotion"
@@ -101,9 +104,9 @@ class IQLConfig:
         if self.update_order not in ("official", "joint"):
             raise ConfigError("unknown update order", field="update_order", found=self.update_order,
                               expected="'official' or 'joint'")
-        if self.precision not in ("fp32", "bf16"):
+        if self.precision not in PRECISIONS:
             raise ConfigError("unknown precision", field="precision", found=self.precision,
-                              expected="'fp32' or 'bf16'")
+                              expected="'fp32', 'bf16' or 'auto' (bf16 where the CPU has bf16 units)")
         if self.log_std_min >= self.log_std_max:
             raise ConfigError("log_std_min must be below log_std_max", field="log_std_min",
                               found=(self.log_std_min, self.log_std_max))
@@ -417,7 +420,8 @@ class IQL:
     def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, seed: int = 0, compile: bool = False) -> None:
         """`compile=True` runs the two loss functions through `torch.compile` (fuses the elementwise
         work; ~10 % fewer CPU-seconds per update here, after ~10 s (fp32) to ~1 min (bf16) of
-        compilation). Same math. `config.precision` picks fp32 or bf16 GEMMs (module docstring)."""
+        compilation). Same math. `config.precision` picks fp32 or bf16 GEMMs (module docstring);
+        `self.precision` is the one in use ("auto" resolved for this machine)."""
         self.config, self.obs_dim, self.act_dim = config, int(obs_dim), int(act_dim)
         init = torch.Generator().manual_seed(int(seed))
         h = config.hidden_dims
@@ -436,7 +440,8 @@ class IQL:
         self.actor_optimizer = FlatAdam([self._actor])
         self.dropout_generator = torch.Generator().manual_seed(int(seed) + 1) if config.dropout else None
         self.step = 0
-        bf16 = config.precision == "bf16"
+        self.precision = resolve_precision(config.precision)
+        bf16 = self.precision == "bf16"
         self._trained_precision = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
         self._value_fn = torch.compile(self._value_loss) if compile else self._value_loss
         self._rest_fn = torch.compile(self._critic_actor_losses) if compile else self._critic_actor_losses
@@ -670,7 +675,9 @@ def train_iql(
     elif not resume:
         for name in ("train.jsonl", "eval.jsonl", "eval.csv"):
             (out / name).unlink(missing_ok=True)
-    write_json_atomic(out / "config.json", {"iql": config.to_dict(), "seed": seed, "dataset": dataset.source,
+    log.info("IQL precision: %s%s", agent.precision, " (auto)" if config.precision == "auto" else "")
+    write_json_atomic(out / "config.json", {"iql": config.to_dict(), "precision_in_use": agent.precision,
+                                            "seed": seed, "dataset": dataset.source,
                                             "dataset_fingerprint": fingerprint, "transitions": len(data),
                                             "task": _task_name(task), "eval_every": eval_every,
                                             "eval_episodes": eval_episodes})

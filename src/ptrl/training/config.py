@@ -49,7 +49,7 @@ class TrainConfig:
     clip_actions: float | None = 0.999  # main L144 clips actions to ±0.999 before segmenting
     # --- engineering
     checkpoint_every_steps: int | None = None  # training state also every N updates (always every epoch)
-    precision: Literal["fp32", "bf16"] = "fp32"  # bf16 = CPU autocast for the training forward pass
+    precision: Literal["fp32", "bf16", "auto"] = "fp32"  # bf16 = CPU autocast; auto = bf16 where fast (ptrl.precision)
     num_threads: int | None = None  # torch.set_num_threads during training; None = leave as is
     # Data-parallel update over this many single-threaded worker threads (each takes a slice of the
     # batch; gradients are summed): ~1.4x faster than 2 OpenMP threads on 2 cores (BENCHMARKS.md).
@@ -77,7 +77,7 @@ class TrainConfig:
         _check(0.0 < self.val_fraction < 1.0, "val_fraction", self.val_fraction, "in (0, 1)")
         _check(self.selection in ("val_loss", "train_loss"), "selection", self.selection,
                "'val_loss' or 'train_loss'")
-        _check(self.precision in ("fp32", "bf16"), "precision", self.precision, "'fp32' or 'bf16'")
+        _check(self.precision in ("fp32", "bf16", "auto"), "precision", self.precision, "'fp32', 'bf16' or 'auto'")
         _check(self.checkpoint_every_steps is None or self.checkpoint_every_steps >= 1,
                "checkpoint_every_steps", self.checkpoint_every_steps, ">= 1 or None")
         _check(self.clip_actions is None or self.clip_actions > 0, "clip_actions", self.clip_actions,

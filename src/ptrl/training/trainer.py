@@ -35,6 +35,7 @@ from ptrl._version import __version__
 from ptrl.checkpoint import load_training_state, save_reward_model, save_training_state
 from ptrl.errors import CheckpointError, ConfigError, DataError
 from ptrl.io import write_json_atomic
+from ptrl.precision import resolve_precision
 from ptrl.training.config import TrainConfig
 from ptrl.training.loss import SKIP, preference_loss, preference_metrics
 from ptrl.training.metrics_log import MetricsLog
@@ -264,6 +265,7 @@ class RewardTrainer:
         self.prefs = prefs
         self.dataset = dataset
         self.config = config
+        self.precision = resolve_precision(config.precision, config.device)  # "auto" → this machine's fast one
         self.out_dir = Path(out_dir)
         self.seed = int(seed)
         self.logger = logger
@@ -326,7 +328,7 @@ class RewardTrainer:
                     idx = st["perm"][b * cfg.batch_size:(b + 1) * cfg.batch_size]
                     batch = self.train_pairs.index(idx)
                     loss, s0, s1 = optimizer_step(self.model, self.optimizer, batch, self.schedule(st["step"]),
-                                                  precision=cfg.precision, workers=cfg.workers)
+                                                  precision=self.precision, workers=cfg.workers)
                     st["step"] += 1
                     st["batch_in_epoch"] = b + 1
                     _accumulate(st["running"], loss, s0, s1, batch.labels)
@@ -455,6 +457,7 @@ class RewardTrainer:
                             "segment_length": int(prefs.segment_length),
                             "dataset_fingerprint": getattr(prefs, "dataset_fingerprint", None)},
             "train_config": self.config.to_dict(),
+            "precision_in_use": self.precision,
             "seed": self.seed,
             "split": {"validation": self.config.validation, "num_train": len(self.train_idx),
                       "num_val": len(self.val_idx)},
