@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ptrl.envs.bench import best_moving_average, read_curve, window_means
+from ptrl.analysis.curves import best_moving_average, read_curve, window_means
 
 
 def main() -> None:

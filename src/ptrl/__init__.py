@@ -7,9 +7,20 @@ that needs them is first used.
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ptrl._version import __version__
+
+if TYPE_CHECKING:  # what IDEs and type checkers see; at run time each name loads on first use (below)
+    from ptrl.checkpoint import load_reward_model, save_reward_model
+    from ptrl.data import (SKIP, EpisodeDataset, PreferenceSet, QuerySet, load_d4rl_hdf5, load_dataset, load_minari,
+                           sample_queries)
+    from ptrl.envs import get_task
+    from ptrl.models import LSTMReward, MLPReward, PreferenceTransformer, PTConfig, RewardModel, build_model
+    from ptrl.pipeline import PipelineConfig, load_config, run_pipeline
+    from ptrl.rl import IQLConfig, evaluate, train_iql
+    from ptrl.teachers import Teacher, make_teacher
+    from ptrl.training import TrainConfig, train_reward_model
 
 _EXPORTS: dict[str, str] = {
     # data
@@ -23,12 +34,14 @@ _EXPORTS: dict[str, str] = {
     "SKIP": "ptrl.data",
     # teachers
     "make_teacher": "ptrl.teachers",
+    "Teacher": "ptrl.teachers",
     # reward models
     "PreferenceTransformer": "ptrl.models",
     "PTConfig": "ptrl.models",
     "MLPReward": "ptrl.models",
     "LSTMReward": "ptrl.models",
     "build_model": "ptrl.models",
+    "RewardModel": "ptrl.models",
     # training and checkpoints
     "TrainConfig": "ptrl.training",
     "train_reward_model": "ptrl.training",
@@ -38,6 +51,13 @@ _EXPORTS: dict[str, str] = {
     # a top-level function of the same name would shadow it.
     # tasks
     "get_task": "ptrl.envs",
+    # offline RL and the whole job
+    "IQLConfig": "ptrl.rl",
+    "train_iql": "ptrl.rl",
+    "evaluate": "ptrl.rl",
+    "PipelineConfig": "ptrl.pipeline",
+    "load_config": "ptrl.pipeline",
+    "run_pipeline": "ptrl.pipeline",
 }
 
 __all__ = ["__version__", *_EXPORTS]

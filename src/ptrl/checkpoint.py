@@ -71,9 +71,9 @@ def save_reward_model(path: str | Path, model: torch.nn.Module, extra: dict[str,
                 raise CheckpointError("extra checkpoint field collides with a reserved one", field=key,
                                       expected=f"a name other than {sorted(info)}")
             info[key] = value
-        from ptrl.io import _json_default
+        from ptrl.io import json_default
 
-        (tmp / INFO_FILE).write_text(json.dumps(info, indent=2, default=_json_default) + "\n")
+        (tmp / INFO_FILE).write_text(json.dumps(info, indent=2, default=json_default) + "\n")
         _swap_in(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -106,7 +106,10 @@ def read_model_info(path: str | Path) -> dict[str, Any]:
 
 
 def load_reward_model(path: str | Path, *, map_location: str | torch.device = "cpu") -> torch.nn.Module:
-    """Rebuild the reward model stored at `path` (a checkpoint folder or its model.json), in eval mode."""
+    """Rebuild the reward model stored at `path` (a checkpoint folder or its model.json), in eval mode.
+
+    The model's `segment_length` is the training H the checkpoint records, so `relabel(model, ds)`
+    needs no window argument."""
     folder = _folder(path)
     info = read_model_info(folder)
     weights = folder / WEIGHTS_FILE
@@ -141,7 +144,23 @@ def load_reward_model(path: str | Path, *, map_location: str | torch.device = "c
         raise CheckpointError("weights do not fit the model that model.json describes", file=weights,
                               found=detail, expected=f"the state_dict of a {info['kind']} model with that config")
     model.load_state_dict(tensors, strict=True)
+    window = recorded_segment_length(info)
+    if window is not None:
+        model.segment_length = window  # what `ptrl.relabel.relabel(model, ds)` uses as its window
     return model.to(map_location).eval()
+
+
+def recorded_segment_length(info: dict[str, Any]) -> int | None:
+    """The training segment length H a checkpoint's model.json records (None when it records none)."""
+    for where in (info, info.get("extra", {})):
+        if not isinstance(where, dict):
+            continue
+        prefs = where.get("preferences")
+        if isinstance(prefs, dict) and prefs.get("segment_length"):
+            return int(prefs["segment_length"])
+        if where.get("segment_length"):
+            return int(where["segment_length"])
+    return None
 
 
 # ---------------------------------------------------------------------------------- training state

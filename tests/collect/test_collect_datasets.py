@@ -62,6 +62,7 @@ def test_medium_replay_stops_at_the_cut(tmp_path):
     assert again["fingerprint"] == res["fingerprint"]
 
 
+@pytest.mark.slow
 def test_killed_collect_resumes_complete_and_consistent(tmp_path):
     out = tmp_path / "killed.hdf5"
     steps = 8_000

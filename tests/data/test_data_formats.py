@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from ptrl.data import SKIP, PreferenceSet, sample_queries
-from ptrl.data.formats import read_ipl, read_uni_rlhf
+from ptrl.data.formats import (read_ipl, read_official_pt, read_uni_rlhf, write_ipl, write_official_pt,
+                               write_uni_rlhf)
 from ptrl.errors import DataError
 
 
@@ -31,7 +32,7 @@ def _prefs(tiny, skip=False):
 # ---------------------------------------------------------------- official PT
 def test_official_pt_label_mapping_and_file_roles(tmp_path):
     folder = _official_folder(tmp_path / "hopper-medium-replay-v2", [10, 20, 30, 40], [11, 21, 31, 41], [0, 1, -1])
-    p = PreferenceSet.from_official_pt(folder, 100)
+    p = read_official_pt(folder, 100)
     # indices_num -> first segment, indices_2_num -> second; 0 -> y=0, 1 -> y=1, -1 -> 0.5
     assert p.starts_0.tolist() == [10, 20, 30] and p.starts_1.tolist() == [11, 21, 31]  # first len(labels)
     assert p.labels.tolist() == [0.0, 1.0, 0.5]
@@ -40,17 +41,17 @@ def test_official_pt_label_mapping_and_file_roles(tmp_path):
 
 def test_official_pt_h_from_suffix(tmp_path):
     folder = _official_folder(tmp_path / "Lift_ph", [1, 2], [3, 4], [1, 0], suffix="_q50")
-    assert PreferenceSet.from_official_pt(folder).segment_length == 50
+    assert read_official_pt(folder).segment_length == 50
     with pytest.raises(DataError, match=r"indices_num2_q50: field 'segment_length': H differs from the file names"):
-        PreferenceSet.from_official_pt(folder, 100)
+        read_official_pt(folder, 100)
 
 
 def test_official_pt_roundtrip(tmp_path, tiny):
     p = _prefs(tiny)
-    p.to_official_pt(tmp_path / "out")
+    write_official_pt(p, tmp_path / "out")
     names = sorted(x.name for x in (tmp_path / "out").iterdir())
     assert names == ["indices_2_num6_q5", "indices_num6_q5", "label_human"]  # the official sorted order
-    back = PreferenceSet.from_official_pt(tmp_path / "out", 5, dataset=tiny)
+    back = read_official_pt(tmp_path / "out", 5, dataset=tiny)
     np.testing.assert_array_equal(back.starts_0, p.starts_0)
     np.testing.assert_array_equal(back.starts_1, p.starts_1)
     np.testing.assert_array_equal(back.labels, p.labels)
@@ -61,43 +62,43 @@ def test_official_pt_roundtrip(tmp_path, tiny):
 def test_official_pt_skipped_refused_or_dropped(tmp_path, tiny):
     p = _prefs(tiny, skip=True)
     with pytest.raises(DataError, match=r"field 'labels': this format has no 'skipped' label; found 1 skipped"):
-        p.to_official_pt(tmp_path / "out")
+        write_official_pt(p, tmp_path / "out")
     assert not (tmp_path / "out").exists()
-    p.to_official_pt(tmp_path / "out", skipped="drop")
-    assert len(PreferenceSet.from_official_pt(tmp_path / "out", 5)) == 5
+    write_official_pt(p, tmp_path / "out", skipped="drop")
+    assert len(read_official_pt(tmp_path / "out", 5)) == 5
 
 
 def test_official_pt_refuses_existing_label_files(tmp_path, tiny):
     p = _prefs(tiny)
-    p.to_official_pt(tmp_path / "out")
+    write_official_pt(p, tmp_path / "out")
     with pytest.raises(DataError, match="folder already holds label files"):
-        p.to_official_pt(tmp_path / "out")
-    p.subset(slice(0, 3)).to_official_pt(tmp_path / "out", overwrite=True)
+        write_official_pt(p, tmp_path / "out")
+    write_official_pt(p.subset(slice(0, 3)), tmp_path / "out", overwrite=True)
     assert len(list((tmp_path / "out").iterdir())) == 3
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "README").write_text("x")
     with pytest.raises(DataError, match="must hold only the label files"):
-        p.to_official_pt(tmp_path / "other")
+        write_official_pt(p, tmp_path / "other")
     assert sorted(x.name for x in (tmp_path / "other").iterdir()) == ["README"]
 
 
 def test_official_pt_bad_label_value(tmp_path):
     folder = _official_folder(tmp_path / "e", [1, 2], [3, 4], [0, 2])
     with pytest.raises(DataError, match=r"label_human: field 'labels': label outside the allowed values; found 2 at query 1"):
-        PreferenceSet.from_official_pt(folder, 100)
+        read_official_pt(folder, 100)
 
 
 def test_official_pt_wrong_file_set(tmp_path):
     folder = _official_folder(tmp_path / "e", [1, 2], [3, 4], [0, 1])
     (folder / "notes.txt").write_text("x")
     with pytest.raises(DataError, match=r"e: field 'files': expected exactly three files"):
-        PreferenceSet.from_official_pt(folder, 100)
+        read_official_pt(folder, 100)
 
 
 def test_official_pt_fewer_indices_than_labels(tmp_path):
     folder = _official_folder(tmp_path / "e", [1], [3], [0, 1])
     with pytest.raises(DataError, match=r"indices_num1: field 'starts_0': fewer start indices than labels"):
-        PreferenceSet.from_official_pt(folder, 100)
+        read_official_pt(folder, 100)
 
 
 def test_official_pt_refuses_code_in_pickle(tmp_path):
@@ -109,24 +110,24 @@ def test_official_pt_refuses_code_in_pickle(tmp_path):
 
     (folder / "label_human").write_bytes(pickle.dumps(Evil()))
     with pytest.raises(DataError, match=r"label_human: field 'labels': not a readable label pickle \(refusing to load builtins.print\)"):
-        PreferenceSet.from_official_pt(folder, 100)
+        read_official_pt(folder, 100)
 
 
 def test_official_pt_indices_outside_dataset(tmp_path, tiny):
     folder = _official_folder(tmp_path / "e", [1, 500], [3, 4], [0, 1])
     with pytest.raises(DataError, match=r"e: field 'starts_0': segment start out of range"):
-        PreferenceSet.from_official_pt(folder, 5, dataset=tiny)
+        read_official_pt(folder, 5, dataset=tiny)
 
 
 # ---------------------------------------------------------------- Uni-RLHF / Clean-Offline-RLHF
 def test_uni_rlhf_roundtrip_and_names(tmp_path, tiny):
     p = _prefs(tiny)
-    p.to_uni_rlhf(tmp_path / "hopper-medium-replay-v2_human_labels", domain="mujoco", env="hopper-medium-replay-v2",
+    write_uni_rlhf(p, tmp_path / "hopper-medium-replay-v2_human_labels", domain="mujoco", env="hopper-medium-replay-v2",
                   tag="abc123")
     names = sorted(x.name for x in (tmp_path / "hopper-medium-replay-v2_human_labels").iterdir())
     suffix = "domain_mujoco_env_hopper-medium-replay-v2_num_6_len_5_abc123.pkl"
     assert names == [f"human_label_{suffix}", f"indices_1_{suffix}", f"indices_2_{suffix}"]  # their sorted order
-    back = PreferenceSet.from_uni_rlhf(tmp_path / "hopper-medium-replay-v2_human_labels", dataset=tiny)
+    back = read_uni_rlhf(tmp_path / "hopper-medium-replay-v2_human_labels", dataset=tiny)
     np.testing.assert_array_equal(back.labels, p.labels)
     np.testing.assert_array_equal(back.starts_0, p.starts_0)
     np.testing.assert_array_equal(back.starts_1, p.starts_1)
@@ -135,15 +136,15 @@ def test_uni_rlhf_roundtrip_and_names(tmp_path, tiny):
 
 def test_uni_rlhf_fake_labels_soft(tmp_path, tiny):
     p = _prefs(tiny)
-    p.to_uni_rlhf(tmp_path / "f", kind="fake_label", tag="t")
+    write_uni_rlhf(p, tmp_path / "f", kind="fake_label", tag="t")
     back = read_uni_rlhf(tmp_path / "f")
     np.testing.assert_array_equal(back.labels, p.labels)
     assert back.teacher == "scripted:uni-rlhf"
 
 
 def test_uni_rlhf_two_sets_need_a_choice(tmp_path, tiny):
-    _prefs(tiny).to_uni_rlhf(tmp_path / "f", tag="a")
-    _prefs(tiny).subset(slice(0, 4)).to_uni_rlhf(tmp_path / "g", tag="b")
+    write_uni_rlhf(_prefs(tiny), tmp_path / "f", tag="a")
+    write_uni_rlhf(_prefs(tiny).subset(slice(0, 4)), tmp_path / "g", tag="b")
     for x in (tmp_path / "g").iterdir():
         x.rename(tmp_path / "f" / x.name)
     with pytest.raises(DataError, match=r"f: field 'files': need exactly one label set"):
@@ -152,7 +153,7 @@ def test_uni_rlhf_two_sets_need_a_choice(tmp_path, tiny):
 
 
 def test_uni_rlhf_missing_indices_file(tmp_path, tiny):
-    _prefs(tiny).to_uni_rlhf(tmp_path / "f", tag="a")
+    write_uni_rlhf(_prefs(tiny), tmp_path / "f", tag="a")
     next((tmp_path / "f").glob("indices_2_*")).unlink()
     with pytest.raises(DataError, match=r"field 'files': incomplete label set"):
         read_uni_rlhf(tmp_path / "f")
@@ -161,7 +162,7 @@ def test_uni_rlhf_missing_indices_file(tmp_path, tiny):
 # ---------------------------------------------------------------- IPL / CPL
 def test_ipl_roundtrip_by_matching(tmp_path, tiny):
     p = _prefs(tiny, skip=True)
-    p.to_ipl(tmp_path / "feedback.npz", tiny)
+    write_ipl(p, tmp_path / "feedback.npz", tiny)
     with np.load(tmp_path / "feedback.npz") as z:
         assert z["obs_1"].shape == (6, 5, 4) and z["action_2"].shape == (6, 5, 2)
         np.testing.assert_array_equal(z["label"], p.labels.astype(np.float32))
@@ -169,14 +170,14 @@ def test_ipl_roundtrip_by_matching(tmp_path, tiny):
         data = {k: z[k] for k in z.files if not k.startswith("ptrl_")}  # a genuine IPL file has no start rows
     np.savez_compressed(tmp_path / "plain.npz", **data)
     for f in ("feedback.npz", "plain.npz"):
-        back = PreferenceSet.from_ipl(tmp_path / f, tiny)
+        back = read_ipl(tmp_path / f, tiny)
         np.testing.assert_array_equal(back.starts_0, p.starts_0)
         np.testing.assert_array_equal(back.starts_1, p.starts_1)
         np.testing.assert_array_equal(back.labels, p.labels)
 
 
 def test_ipl_segment_not_in_dataset(tmp_path, tiny):
-    _prefs(tiny).to_ipl(tmp_path / "f.npz", tiny)
+    write_ipl(_prefs(tiny), tmp_path / "f.npz", tiny)
     with np.load(tmp_path / "f.npz") as z:
         data = {k: z[k] for k in z.files if not k.startswith("ptrl_")}
     data["obs_2"][3, 2, 0] += 1.0
@@ -186,7 +187,7 @@ def test_ipl_segment_not_in_dataset(tmp_path, tiny):
 
 
 def test_ipl_missing_key_and_wrong_shape(tmp_path, tiny):
-    _prefs(tiny).to_ipl(tmp_path / "f.npz", tiny)
+    write_ipl(_prefs(tiny), tmp_path / "f.npz", tiny)
     with np.load(tmp_path / "f.npz") as z:
         data = {k: z[k] for k in z.files}
     np.savez(tmp_path / "a.npz", **{k: v for k, v in data.items() if k != "action_1"})
@@ -198,7 +199,7 @@ def test_ipl_missing_key_and_wrong_shape(tmp_path, tiny):
 
 
 def test_ipl_bad_label(tmp_path, tiny):
-    _prefs(tiny).to_ipl(tmp_path / "f.npz", tiny)
+    write_ipl(_prefs(tiny), tmp_path / "f.npz", tiny)
     with np.load(tmp_path / "f.npz") as z:
         data = {k: z[k] for k in z.files}
     data["label"][0] = 0.7
@@ -218,5 +219,5 @@ def test_official_pt_reads_numpy1_style_pickles(tmp_path, protocol):
         if protocol < 4:
             raw = raw.replace(b"cnumpy._core.multiarray\n", b"cnumpy.core.multiarray\n")
         (folder / name).write_bytes(raw)
-    p = PreferenceSet.from_official_pt(folder, 100)
+    p = read_official_pt(folder, 100)
     assert p.starts_0.tolist() == [5, 6] and p.starts_1.tolist() == [7, 8] and p.labels.tolist() == [1.0, 0.5]

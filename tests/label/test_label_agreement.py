@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import pytest
 
+from ptrl.errors import ConfigError
 from ptrl.label.export import LabelRow, agreement_report, cohen_kappa, fleiss_kappa, majority_value, report_csv
 from ptrl.label.instructions import default_instructions
 from ptrl.label.store import SKIP
@@ -47,5 +48,5 @@ def test_report_skips_are_left_out_and_teacher_compared():
 def test_default_instructions_per_task():
     assert "forward" in default_instructions("hopper") and default_instructions("walker2d").startswith("Walker2d")
     assert "flipping" in default_instructions("antmaze-medium") and "goal" in default_instructions("pointmaze-umaze")
-    with pytest.raises(Exception, match="non-empty string"):
+    with pytest.raises(ConfigError, match="non-empty string"):
         default_instructions("")

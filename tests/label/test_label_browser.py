@@ -75,6 +75,7 @@ BOTH_READY = """() => ['v0','v1'].every(id => { const v = document.getElementByI
 BOTH_PLAYING = """() => ['v0','v1'].every(id => document.getElementById(id).currentTime > 0.2)"""
 
 
+@pytest.mark.slow
 def test_browser_plays_both_videos_and_labels_by_keyboard(live_server):
     from playwright.sync_api import sync_playwright
 

@@ -54,6 +54,7 @@ def wait_healthy(base: str, proc: subprocess.Popen, timeout: float = 60.0) -> No
     raise AssertionError("server did not become healthy")
 
 
+@pytest.mark.slow
 def test_acknowledged_labels_survive_sigkill_exactly_once(tmp_path: Path, datasets_dir: Path):
     import httpx
     from sqlalchemy import func, select

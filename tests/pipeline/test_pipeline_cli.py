@@ -7,7 +7,8 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from ptrl.cli import app
-from ptrl.pipeline import Stages, _dataset_stage, config_from_dict
+from ptrl.pipeline import Stages, config_from_dict
+from ptrl.pipeline.stages import dataset_stage
 
 from test_pipeline_run import tiny_dataset
 
@@ -86,7 +87,7 @@ def test_missing_dataset_falls_back_to_collect(tmp_path):
     cfg = config_from_dict({"dataset": {"path": str(tmp_path / "absent.hdf5"),
                                         "collect": {"task": "hopper", "kind": "random", "steps": 300,
                                                     "options": {"num_envs": 2, "progress": False}}}})
-    ref, summary = _dataset_stage(cfg, Stages(tmp_path / "run", log=lambda m: None))
+    ref, summary = dataset_stage(cfg, Stages(tmp_path / "run", log=lambda m: None))
     assert Path(ref.path).parent == tmp_path / "run" / "dataset" and Path(ref.path).exists()
     assert summary["transitions"] == 300 and summary["has_state"]
     done = json.loads((tmp_path / "run" / "dataset" / "done.json").read_text())

@@ -62,15 +62,15 @@ def test_bad_toml_and_missing_file_name_the_file(tmp_path):
 
 
 def test_reward_override_tables_are_checked(tmp_path):
-    from ptrl.pipeline import _reward_overrides
+    from ptrl.pipeline.stages import reward_overrides
 
     c = config_from_dict({"dataset": {"path": "x"}, "reward": {"pt": {"modle": {}}}})
     with pytest.raises(ConfigError, match="field 'reward.pt.modle'"):
-        _reward_overrides(c, "pt")
+        reward_overrides(c, "pt")
 
 
 def test_shipped_configs_load():
-    from ptrl.study import load_study
+    from ptrl.pipeline.study import load_study
 
     paths = sorted((REPO / "configs").glob("*.toml"))
     assert {"demo.toml", "hopper-cpu.toml", "table1-cpu.toml"} <= {p.name for p in paths}

@@ -102,7 +102,12 @@ def test_results_table_has_every_method(finished):
     assert [ln.split(",")[1] for ln in csv_lines[1:]] == ["task-reward", "mr", "pt"]
     rec = {r["method"]: r for r in result.results}
     assert all(np.isfinite(rec[m]["normalized_score"]) for m in rec)
-    assert 0.0 <= rec["pt"]["heldout_accuracy"] <= 1.0 and rec["task-reward"]["heldout_accuracy"] is None
+    assert rec["task-reward"]["heldout_accuracy"] is None
+    from ptrl.training.loss import preference_metrics
+
+    with np.load(run_dir / "reward" / "pt" / "seed0" / "heldout_scores.npz") as z:  # the table's number, recomputed
+        m = preference_metrics(z["score_0"], z["score_1"], z["labels"])
+    assert m["n_nontie"] > 0 and rec["pt"]["heldout_accuracy"] == pytest.approx(m["accuracy"])
 
 
 def test_finished_run_skips_every_stage(finished):

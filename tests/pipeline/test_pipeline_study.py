@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ptrl.errors import ConfigError
-from ptrl.study import load_study, run_study
+from ptrl.pipeline.study import load_study, run_study
 
 from test_pipeline_run import tiny_config, tiny_dataset
 

@@ -8,7 +8,8 @@ import torch
 from ptrl.data import EpisodeDataset
 from ptrl.errors import ConfigError, DataError
 from ptrl.models import build_model
-from ptrl.relabel import FastPT, normalize, relabel, relabel_naive
+from ptrl.relabel import normalize, relabel, relabel_naive
+from ptrl.relabel.fast_pt import FastPT, supports_fast
 from ptrl.relabel.windows import needed_pairs, window_starts
 
 H = 8
@@ -83,7 +84,10 @@ def test_fast_path_is_float_close_not_bitwise_identical():
     """Guard against the fast path silently falling back to the naive one."""
     ds = make_dataset()
     model = random_model("pt")
-    assert FastPT is not None and not np.array_equal(relabel(model, ds, H), relabel_naive(model, ds, H))
+    assert supports_fast(model)  # a one-layer PT: relabel takes the fast path for it
+    fast, naive = relabel(model, ds, H), relabel_naive(model, ds, H)
+    assert not np.array_equal(fast, naive)
+    np.testing.assert_allclose(fast, naive, rtol=1e-4, atol=1e-5)
 
 
 def test_window_longer_than_every_episode():
@@ -211,3 +215,18 @@ def test_window_from_checkpoint_reads_the_training_segment_length(tmp_path):
     np.testing.assert_array_equal(relabel(loaded, ds), relabel(model, ds, H))
     save_reward_model(tmp_path / "bare", model)
     assert window_from_checkpoint(tmp_path / "bare") is None
+
+
+def test_a_loaded_checkpoint_relabels_with_its_training_window(tmp_path):
+    """`relabel(load_reward_model(path), ds)` reads the window H from the checkpoint."""
+    from ptrl.checkpoint import load_reward_model, save_reward_model
+
+    ds = make_dataset()
+    model = random_model("pt")
+    save_reward_model(tmp_path / "ckpt", model, {"preferences": {"segment_length": H}})
+    loaded = load_reward_model(tmp_path / "ckpt")
+    assert loaded.segment_length == H
+    np.testing.assert_array_equal(relabel(loaded, ds), relabel(model, ds, H))
+    save_reward_model(tmp_path / "bare", model)
+    with pytest.raises(ConfigError, match="window"):
+        relabel(load_reward_model(tmp_path / "bare"), ds)

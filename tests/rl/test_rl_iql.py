@@ -10,17 +10,17 @@ import torch
 
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.errors import CheckpointError, ConfigError
+from ptrl.relabel.normalize import normalize_true_rewards
 from ptrl.rl.iql import (
     IQL,
-    EnsembleCritic,
     FlatAdam,
     FlatParameters,
     IQLConfig,
-    MLP,
+    IQLCriticEnsemble,
+    IQLMLP,
     cosine_lr,
     expectile_loss,
     load_policy,
-    normalize_true_rewards,
     previous_rewards,
     train_iql,
     transition_table,
@@ -97,7 +97,7 @@ def test_cosine_schedule_is_optax_cosine_decay():
 
 def test_fused_twin_critic_equals_two_separate_critics():
     g = torch.Generator().manual_seed(0)
-    critic = EnsembleCritic(6, (16, 16), g)
+    critic = IQLCriticEnsemble(6, (16, 16), g)
     sa = torch.randn(10, 6)
     q = critic(sa)  # (2, B)
     for e in range(2):
@@ -118,7 +118,7 @@ def test_fused_twin_critic_equals_two_separate_critics():
 
 def test_orthogonal_init_as_official_common_py():
     g = torch.Generator().manual_seed(0)
-    mlp = MLP([8, 32, 32, 1], g)
+    mlp = IQLMLP([8, 32, 32, 1], g)
     w = mlp.weights[1]  # (out, in) square: orthogonal · √2
     torch.testing.assert_close(w @ w.t(), 2.0 * torch.eye(32), atol=1e-5, rtol=0)
     assert all(float(b.detach().abs().max()) == 0.0 for b in mlp.biases)
@@ -130,8 +130,8 @@ def test_orthogonal_init_as_official_common_py():
 
 def test_flat_adam_equals_torch_adam():
     torch.manual_seed(0)
-    net = MLP([3, 8, 1], torch.Generator().manual_seed(1))
-    ref = MLP([3, 8, 1], torch.Generator().manual_seed(1))
+    net = IQLMLP([3, 8, 1], torch.Generator().manual_seed(1))
+    ref = IQLMLP([3, 8, 1], torch.Generator().manual_seed(1))
     flat = FlatParameters(net)
     adam = FlatAdam([flat])
     ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)

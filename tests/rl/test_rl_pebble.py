@@ -21,10 +21,9 @@ from ptrl.errors import ConfigError
 from ptrl.relabel import relabel
 from ptrl.rl.buffer import ReplayBuffer
 from ptrl.rl.entropy import RunningStd, knn_distance, state_entropy_reward
+from ptrl.analysis.pebble_report import write_report
+from ptrl.label.teacher import AppTeacher
 from ptrl.rl.pebble import (
-    AppTeacher,
-    RewardEnsemble,
-    _sac_update,
     disagreement_scores,
     entropy_scores,
     pebble_preset,
@@ -32,10 +31,11 @@ from ptrl.rl.pebble import (
     run_pebble,
     sample_pairs,
     select_queries,
+    sac_update,
     top_indices,
-    write_report,
 )
 from ptrl.rl.sac import SAC, SACConfig
+from ptrl.training.ensemble import RewardEnsemble
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -88,7 +88,7 @@ def test_pretraining_batch_reward_is_the_normalised_knn_entropy():
     cfg = pebble_preset("tiny")
     stats = RunningStd()
     replay = copy.deepcopy(rng)
-    _sac_update(agent, buf, rng, stats, cfg, intrinsic=True)
+    sac_update(agent, buf, rng, stats, cfg, intrinsic=True)
     idx = replay.integers(0, buf.size, size=16)  # the rows the update drew
     obs = buf.observations[idx].astype(np.float64)
     ref = buf.observations[: buf.size].astype(np.float64)
@@ -97,7 +97,7 @@ def test_pretraining_batch_reward_is_the_normalised_knn_entropy():
     expected_std.update(brute)
     np.testing.assert_allclose(seen[0]["obs"].numpy(), buf.observations[idx])
     np.testing.assert_allclose(seen[0]["rew"].numpy(), brute / expected_std.std, rtol=1e-5)
-    _sac_update(agent, buf, rng, stats, cfg, intrinsic=False)  # after pre-training: the buffer's rewards
+    sac_update(agent, buf, rng, stats, cfg, intrinsic=False)  # after pre-training: the buffer's rewards
     assert torch.equal(seen[1]["rew"], torch.zeros(16))
 
 
@@ -341,7 +341,7 @@ def test_loop_pauses_for_humans_and_resumes_with_their_labels(tmp_path):
     assert any("admin login" in m for m in messages)  # first admin created and its link printed
     assert res["stage_log"][0]["train_accuracy"] is not None  # the model was trained on them
     ds = res["buffer"].to_dataset()
-    np.testing.assert_array_equal(res["buffer"].rewards[: ds.num_transitions if hasattr(ds, "num_transitions") else len(ds)],
+    np.testing.assert_array_equal(res["buffer"].rewards[: len(ds)],
                                   relabel(res["ensemble"].models[0], ds, window=cfg.segment_length))
 
 

@@ -10,7 +10,7 @@ import torch
 from ptrl.errors import ConfigError
 from ptrl.rl.buffer import ReplayBuffer
 from ptrl.rl.networks import EnsembleCritic, TanhGaussianPolicy, mlp
-from ptrl.rl.sac import SAC, SACConfig, TrainConfig, train_sac
+from ptrl.rl.sac import SAC, SACConfig, SACRunConfig, train_sac
 
 
 def test_mlp_shape_and_layers():
@@ -100,8 +100,10 @@ def _sb3_style_update(ag: SAC, opts: dict, batch: dict) -> None:
             tp.mul_(1 - cfg.tau).add_(cfg.tau * p)
 
 
-def test_update_equals_sb3_three_optimiser_order():
-    """One Adam and two backward passes give SB3's parameters: the actor sees the updated critic."""
+def test_one_adam_update_equals_the_three_optimiser_order_written_out():
+    """One Adam and two backward passes give the parameters of SB3's update order (three Adams; α,
+    critic, then an actor that sees the updated critic), written out here on ptrl's own networks.
+    The comparison with SB3 itself is `benchmarks/sac_sb3_step.py` (SB3 is not a test dependency)."""
     import copy
 
     rng = np.random.default_rng(0)
@@ -163,8 +165,9 @@ class _Stop(Exception):
     pass
 
 
+@pytest.mark.slow
 def test_resume_reproduces_an_uninterrupted_run(tmp_path):
-    cfg = TrainConfig(task="hopper", total_steps=500, seed=3, checkpoint_every=100, progress=False)
+    cfg = SACRunConfig(task="hopper", total_steps=500, seed=3, checkpoint_every=100, progress=False)
     straight = train_sac(cfg, TINY, tmp_path / "a")
 
     def crash(info):
@@ -188,6 +191,6 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
 
 
 def test_reward_fn_replaces_the_training_reward(tmp_path):
-    out = train_sac(TrainConfig(total_steps=150, progress=False), TINY, None, reward_fn=lambda o, a, n: 7.0)
+    out = train_sac(SACRunConfig(total_steps=150, progress=False), TINY, None, reward_fn=lambda o, a, n: 7.0)
     buf = out["buffer"]
     assert np.all(buf.rewards[:150] == 7.0) and not np.all(buf.env_rewards[:150] == 7.0)

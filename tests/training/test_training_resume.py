@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -26,6 +27,7 @@ def _wait(proc: subprocess.Popen) -> None:
     assert proc.returncode == 0 and "DONE" in out, err[-3000:]
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_gives_identical_parameters(tmp_path):
     ref_dir, run_dir = tmp_path / "uninterrupted", tmp_path / "killed"
     ref = _child(ref_dir, 0.0)

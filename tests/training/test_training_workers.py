@@ -47,3 +47,24 @@ def test_parallel_update_equals_single_update(kind, workers):
 def test_workers_must_be_positive():
     with pytest.raises(ConfigError, match="workers"):
         TrainConfig(workers=0)
+
+
+def test_fast_bf16_update_with_workers_equals_one_worker():
+    """The benchmarked combination (fast attention, bf16, workers=2) is the same update as workers=1,
+    up to bf16 rounding of the half-batches."""
+    cfg = {**tiny_pt_config(), "embd_dropout": 0.0, "attn_dropout": 0.0, "resid_dropout": 0.0, "attention": "fast"}
+    models = [build_model("pt", cfg, generator=torch.Generator().manual_seed(0)).train() for _ in range(2)]
+    opts = [make_optimizer(m, TrainConfig.for_model("pt")) for m in models]
+    batch = _batch()
+    l1, a0, a1 = optimizer_step(models[0], opts[0], batch, 1e-3, precision="bf16")
+    l2, b0, b1 = optimizer_step(models[1], opts[1], batch, 1e-3, precision="bf16", workers=2)
+    assert l2 == pytest.approx(l1, rel=1e-2)
+    torch.testing.assert_close(b0, a0, rtol=2e-2, atol=2e-2)
+    torch.testing.assert_close(b1, a1, rtol=2e-2, atol=2e-2)
+    fp32 = build_model("pt", cfg, generator=torch.Generator().manual_seed(0)).train()
+    l32, _, _ = optimizer_step(fp32, make_optimizer(fp32, TrainConfig.for_model("pt")), batch, 1e-3)
+    assert l1 != l32 and l1 == pytest.approx(l32, rel=5e-2)  # bf16 really ran, and stayed close to fp32
+    for (name, p), q in zip(models[0].named_parameters(), models[1].parameters()):
+        if p.grad is not None:
+            scale = float(p.grad.abs().max())
+            torch.testing.assert_close(q.grad, p.grad, rtol=5e-2, atol=max(5e-2 * scale, 1e-5), msg=name)

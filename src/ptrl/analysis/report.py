@@ -14,7 +14,6 @@ import base64
 import csv
 import dataclasses
 import html
-import json
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -27,6 +26,7 @@ from ptrl.analysis.checks import episode_length_checks, method_notes
 from ptrl.analysis.tables import METHOD_LABELS, summarize, to_html
 from ptrl.errors import DataError
 from ptrl.io import write_text_atomic
+from ptrl.layout import CHAIN_STAGES, SHARED_STAGES, RunLayout
 
 LEARNED = ("pt", "mr", "nmr")
 
@@ -48,11 +48,12 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments
     default to the run's [report] config. Missing parts (a stage not run yet) become a note.
     """
     run_dir = Path(run_dir)
+    layout = RunLayout(run_dir)
     log = log or (lambda msg: None)
-    manifest = _read_json(run_dir / "run.json")
+    manifest = layout.read_manifest()
     if manifest is None:
         raise DataError("not a pipeline run folder (run.json missing); run `ptrl pipeline CONFIG` first",
-                        file=run_dir / "run.json")
+                        file=layout.manifest)
     config = manifest.get("config", {})
     rep = config.get("report", {})
     segments = rep.get("segments", 3) if segments is None else segments
@@ -65,7 +66,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments
     log("report: agreement and segment figures")
     sections += _models_on_segments(run_dir, manifest, runs, segments, video, rep.get("video_size", 256), log)
     page = render_page(f"ptrl report — {config.get('name', run_dir.name)}", sections)
-    out = Path(out) if out is not None else run_dir / "report.html"
+    out = Path(out) if out is not None else layout.report
     write_text_atomic(out, page)
     out.chmod(0o644)  # a page to share: readable like any document, not private like a temp file
     return out
@@ -82,21 +83,10 @@ class _Run:
     evaluate: dict[str, Any] | None
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def _collect_runs(run_dir: Path, config: Mapping[str, Any]) -> list[_Run]:
-    out = []
-    for seed in config.get("seeds", []):
-        for method in config.get("methods", []):
-            def done(stage: str) -> dict[str, Any] | None:
-                return _read_json(run_dir / stage / method / f"seed{seed}" / "done.json")
-            out.append(_Run(method, seed, done("reward"), done("relabel"), done("iql"), done("evaluate")))
-    return out
+    layout = RunLayout(run_dir)
+    return [_Run(method, seed, *(layout.done(stage, method, seed) for stage in CHAIN_STAGES))
+            for seed in config.get("seeds", []) for method in config.get("methods", [])]
 
 
 # ---------------------------------------------------------------------- sections
@@ -104,7 +94,7 @@ def _overview(run_dir: Path, manifest: Mapping[str, Any], runs: Sequence[_Run]) 
     config = manifest.get("config", {})
     fp = manifest.get("fingerprints", {})
     ds = fp.get("dataset_summary") or {}
-    teacher = _read_json(run_dir / "teacher" / "done.json") or {}
+    teacher = RunLayout(run_dir).done("teacher") or {}
     tinfo = teacher.get("info", {})
     rows = [
         ("task", config.get("task")),
@@ -134,12 +124,12 @@ def _overview(run_dir: Path, manifest: Mapping[str, Any], runs: Sequence[_Run]) 
 def _timings(run_dir: Path, runs: Sequence[_Run]) -> str:
     cells: dict[str, dict[str, str]] = {}
     shared = []
-    for stage in ("dataset", "queries", "teacher"):
-        d = _read_json(run_dir / stage / "done.json")
+    for stage in SHARED_STAGES:
+        d = RunLayout(run_dir).done(stage)
         if d:
             shared.append(f"{stage} {_secs(d)}")
     for r in runs:
-        for stage in ("reward", "relabel", "iql", "evaluate"):
+        for stage in CHAIN_STAGES:
             d = getattr(r, stage)
             if d:
                 cells.setdefault(f"{r.method}/seed{r.seed}", {})[stage] = _secs(d)
@@ -272,7 +262,7 @@ def _curves(run_dir: Path, runs: Sequence[_Run], config: Mapping[str, Any]) -> S
     for r in runs:
         if not r.iql:
             continue
-        rows = _read_csv(run_dir / "iql" / r.method / f"seed{r.seed}" / r.iql["info"].get("curve", "eval.csv"))
+        rows = _read_csv(RunLayout(run_dir).stage("iql", r.method, r.seed) / r.iql["info"].get("curve", "eval.csv"))
         if not rows:
             continue
         ycol = next((c for c in ("normalized_mean", "normalized_score", "return_mean") if c in rows[0]), ycol)
@@ -332,12 +322,12 @@ def _models_on_segments(run_dir: Path, manifest: Mapping[str, Any], runs: Sequen
     for r in runs:
         if r.method in LEARNED and r.reward and r.method not in first:
             first[r.method] = r
-    held_path = run_dir / "teacher" / "heldout.npz"
+    held_path = RunLayout(run_dir).labels("heldout")
     if not first or not held_path.exists():
         return [Section("Reward and importance weight along segments (Figure 3)",
                         "<p class='note'>Needs a trained reward model and held-out queries.</p>", "figure3")]
     try:
-        dataset = _load_run_dataset(manifest)
+        dataset = RunLayout(run_dir).dataset_ref(manifest).load()
     except Exception as exc:  # the report must still be written when the data moved
         return [Section("Reward and importance weight along segments (Figure 3)",
                         f"<p class='note'>Cannot load the run's dataset: {html.escape(str(exc))}</p>", "figure3")]
@@ -359,14 +349,6 @@ def _models_on_segments(run_dir: Path, manifest: Mapping[str, Any], runs: Sequen
     return [_agreement(run_dir, dataset, held, first, manifest), fig3]
 
 
-def _load_run_dataset(manifest: Mapping[str, Any]) -> Any:
-    from ptrl.pipeline import _DatasetRef, _load_dataset
-
-    fp = manifest.get("fingerprints", {})
-    flatten = manifest.get("config", {}).get("dataset", {}).get("flatten", "none")
-    return _load_dataset(_DatasetRef(fp["dataset_path"], flatten, fp.get("dataset", "")))
-
-
 def _agreement(run_dir: Path, dataset: Any, held: Any, first: Mapping[str, _Run],
                manifest: Mapping[str, Any]) -> Section:
     """How often the teacher, the oracle and each model pick the same segment of a held-out query."""
@@ -382,7 +364,7 @@ def _agreement(run_dir: Path, dataset: Any, held: Any, first: Mapping[str, _Run]
         except Exception:  # an oracle that needs information this dataset lacks: leave it out
             pass
     for method, r in first.items():
-        scores = run_dir / "reward" / method / f"seed{r.seed}" / "heldout_scores.npz"
+        scores = RunLayout(run_dir).heldout_scores(method, r.seed)
         if scores.exists():
             with np.load(scores) as z:
                 d = z["score_1"] - z["score_0"]

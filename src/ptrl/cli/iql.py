@@ -54,38 +54,23 @@ def train_iql_command(
     from ptrl.data.loaders import load_dataset
     from ptrl.envs.registry import get_task
     from ptrl.errors import DataError
-    from ptrl.rl.iql import IQLConfig, normalize_true_rewards, train_iql
+    from ptrl.relabel.normalize import iql_rewards
+    from ptrl.rl.iql import IQLConfig, train_iql
 
     torch.set_num_threads(threads)
     spec = get_task(task)
     ds = load_dataset(dataset)
-    from ptrl.relabel.normalize import DEFAULT_METHOD, METHODS
-
-    if normalize not in ("auto", *METHODS):
-        raise ConfigError("unknown normalisation", field="--normalize", found=normalize,
-                          expected=f"'auto' or one of {list(METHODS)}")
-    if rewards is None and normalize not in ("auto", "none"):
-        raise ConfigError("this normalisation is for relabelled rewards", field="--normalize", found=normalize,
-                          expected="--rewards FILE as well, or 'auto' / 'none' for the task reward")
+    relabelled = None
     if rewards is not None:
         try:
-            r = np.load(rewards)
+            relabelled = np.load(rewards)
         except (OSError, ValueError) as exc:
             raise DataError(f"cannot read rewards ({exc})", file=rewards, expected="a .npy array") from exc
-        if r.shape != (len(ds),):
-            raise DataError("rewards do not match the dataset", file=rewards, found=r.shape, expected=f"({len(ds)},)")
-        if normalize != "none":
-            from ptrl.relabel.normalize import normalize as relabel_normalize
-
-            method = DEFAULT_METHOD if normalize == "auto" else normalize
-            if method in ("official", "paper") and spec.domain not in ("locomotion", "antmaze", "adroit", "robomimic"):
-                raise ConfigError("no PT normalisation for this domain; pass --normalize none", field="--task",
-                                  found=spec.domain)
-            r = relabel_normalize(r, ds, spec.domain, spec.max_episode_steps, method=method)
-        how = "not normalised" if normalize == "none" else f"relabelled, normalised with '{method}'"
-    else:
-        r = normalize_true_rewards(ds, spec.domain) if normalize == "auto" else ds.rewards
-        how = "task reward, " + ("the IQL recipe" if normalize == "auto" else "not normalised")
+        if relabelled.shape != (len(ds),):
+            raise DataError("rewards do not match the dataset", file=rewards, found=relabelled.shape,
+                            expected=f"({len(ds)},)")
+    r, how = iql_rewards(ds, spec.domain, spec.max_episode_steps, relabelled=relabelled, method=normalize,
+                         field="--normalize")
     ds = ds.with_rewards(r)
     typer.echo(f"rewards: {how} (mean {float(np.mean(r)):.3f}, min {float(np.min(r)):.3f}, max {float(np.max(r)):.3f})")
     config = IQLConfig.for_domain(spec.domain, max_steps=steps, update_order=update_order, precision=precision)

@@ -48,7 +48,9 @@ def register(app: typer.Typer) -> None:
         Humans instead of the script: --teacher human (the app starts on --port and prints login links;
         training waits for each batch). Killed runs resume when started again with the same --run-dir.
         """
-        from ptrl.rl.pebble import AppTeacher, pebble_preset, run_pebble, write_report
+        from ptrl.analysis.pebble_report import write_report
+        from ptrl.label.teacher import make_app_teacher
+        from ptrl.rl.pebble import pebble_preset, run_pebble
 
         if report_only:
             typer.echo(str(write_report(run_dir, video=video, log=typer.echo)))
@@ -65,14 +67,8 @@ def register(app: typer.Typer) -> None:
         cfg = pebble_preset(preset, task=task, teacher=teacher, seed=seed, video=video, progress=True, **overrides)
         human = None
         if teacher == "human":
-            from ptrl.label.instructions import default_instructions
-            from ptrl.teachers.backflip import BACKFLIP_INSTRUCTIONS
-
-            run_dir.mkdir(parents=True, exist_ok=True)
-            human = AppTeacher(db=db or f"sqlite:///{(run_dir / 'labels.db').resolve()}", task=task, host=host, port=port,
-                               timeout_s=label_timeout, video_dir=run_dir / "video-cache", tokens_file=run_dir / "tokens.json",
-                               instructions=BACKFLIP_INSTRUCTIONS if (criterion or "backflip") == "backflip" and task == "hopper"
-                               else default_instructions(task), log=typer.echo)
+            human = make_app_teacher(run_dir, task, criterion=criterion, db=db, host=host, port=port,
+                                     timeout_s=label_timeout, log=typer.echo)
         result = run_pebble(cfg, run_dir, teacher=human, log=typer.echo)
         report = write_report(run_dir, video=video, log=typer.echo)
         typer.echo(f"{result['env_steps']} steps, {result['stages']} stages, {result['labels']} labels, "

@@ -88,10 +88,10 @@ def register(app: typer.Typer) -> None:
         """Release an annotator's queue (their labels stay), e.g. when they stopped for good."""
         from ptrl.label import store
         from ptrl.label.db import Database
-        from ptrl.label.server import _pick_project
+        from ptrl.label.server import pick_project
 
         database = Database(db)
-        n = store.release_queue(database, _pick_project(database, project).id, name)
+        n = store.release_queue(database, pick_project(database, project).id, name)
         typer.echo(f"released {n} queries from {name}'s queue")
 
     @serve_app.command("export")

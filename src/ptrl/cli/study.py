@@ -21,7 +21,7 @@ def study_command(
 ) -> None:
     """Run every (task, normalisation) cell as a resumable pipeline run sharing labels and reward models,
     then write OUT/study.md: D4RL scores, episode lengths and reward statistics, mean ± std over seeds."""
-    from ptrl.study import load_study, run_study, write_study_table
+    from ptrl.pipeline.study import load_study, run_study, write_study_table
 
     study = load_study(config, set_, normalize.split(",") if normalize else None,
                        tasks.split(",") if tasks else None)

@@ -9,6 +9,7 @@ from typing import Any
 
 import typer
 
+from ptrl.configfile import parse_override
 from ptrl.errors import ConfigError
 
 
@@ -41,8 +42,9 @@ def train_reward(
     threads: int = typer.Option(None, help="torch threads during training (default: torch's choice)."),
     flatten: str = typer.Option("none", help="Row layout for .hdf5 datasets: none | d4rl-qlearning | "
                                              "d4rl-qlearning-antmaze (must match how the preferences were made)."),
-    set_: list[str] = typer.Option([], "--set", help="Override one field: model.<field>=<json> or "
-                                                     "train.<field>=<json>, e.g. --set model.n_layer=2 (repeatable)."),
+    set_: list[str] = typer.Option([], "--set", help="Override one field: model.<field>=<value> or "
+                                                     "train.<field>=<value> (TOML values, as `ptrl pipeline --set`), "
+                                                     "e.g. --set model.n_layer=2 (repeatable)."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue an interrupted run in --out."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
@@ -86,19 +88,15 @@ def train_reward(
 
 
 def _parse_sets(items: list[str]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """`--set model.n_layer=2` / `--set train.lr=3e-4`: the same TOML value grammar as `ptrl pipeline --set`."""
     model: dict[str, Any] = {}
     train: dict[str, Any] = {}
     for item in items:
-        key, sep, raw = item.partition("=")
-        scope, dot, field = key.partition(".")
-        if not sep or not dot or scope not in ("model", "train") or not field:
+        parts, value = parse_override(item)
+        if len(parts) != 2 or parts[0] not in ("model", "train") or not parts[1]:
             raise ConfigError("bad --set", field="--set", found=item, expected="model.<field>=<value> or "
                                                                             "train.<field>=<value>")
-        try:
-            value: Any = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
         if isinstance(value, list):
             value = tuple(value)
-        (model if scope == "model" else train)[field] = value
+        (model if parts[0] == "model" else train)[parts[1]] = value
     return model, train

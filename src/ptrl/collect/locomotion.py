@@ -23,13 +23,13 @@ import numpy as np
 import torch
 
 from ptrl.data.episodes import EpisodeDataset
-from ptrl.envs.make import make_env, mujoco_state
+from ptrl.envs.make import episode_seed, make_env, mujoco_state
 from ptrl.envs.registry import get_task
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.io import atomic_path
 from ptrl.rl.buffer import ReplayBuffer
 from ptrl.rl.networks import TanhGaussianPolicy
-from ptrl.rl.sac import SACConfig, TrainConfig, _episode_seed, load_policy, train_sac
+from ptrl.rl.sac import SACConfig, SACRunConfig, load_policy, train_sac
 
 LOCOMOTION_KINDS = ("random", "medium-replay", "medium", "expert", "medium-expert", "full-replay")
 
@@ -66,7 +66,7 @@ def collect_locomotion(cfg: LocomotionCollectConfig, work: Path, sac_cfg: SACCon
     meta: dict[str, Any] = {"task": cfg.task, "gym_id": spec.gym_id, "kind": cfg.kind}
     if cfg.kind in ("medium-replay", "full-replay"):
         stop = cfg.kind == "medium-replay"
-        run = train_sac(TrainConfig(task=cfg.task, total_steps=cfg.steps, seed=cfg.seed,
+        run = train_sac(SACRunConfig(task=cfg.task, total_steps=cfg.steps, seed=cfg.seed,
                                     checkpoint_every=cfg.checkpoint_every, stop_return=target if stop else None,
                                     stop_window=cfg.stop_window, stop_at_cut=stop, progress=cfg.progress),
                         sac_cfg, work / ("sac-medium" if stop else "sac-full"))
@@ -103,7 +103,7 @@ def _medium_policy(cfg, work: Path, sac_cfg, target: float) -> tuple[TanhGaussia
     if cfg.medium_policy:
         return load_policy(cfg.medium_policy), {"policy_file": cfg.medium_policy}
     run_dir = work / "sac-medium"
-    run = train_sac(TrainConfig(task=cfg.task, total_steps=cfg.max_train_steps, seed=cfg.seed,
+    run = train_sac(SACRunConfig(task=cfg.task, total_steps=cfg.max_train_steps, seed=cfg.seed,
                                 checkpoint_every=cfg.checkpoint_every, stop_return=target,
                                 stop_window=cfg.stop_window, stop_at_cut=True, progress=cfg.progress),
                     sac_cfg, run_dir)
@@ -117,7 +117,7 @@ def _expert_policy(cfg, work: Path, sac_cfg) -> tuple[TanhGaussianPolicy, dict]:
     if cfg.expert_policy:
         return load_policy(cfg.expert_policy), {"policy_file": cfg.expert_policy}
     run_dir = work / "sac-expert"
-    run = train_sac(TrainConfig(task=cfg.task, total_steps=cfg.expert_train_steps, seed=cfg.seed,
+    run = train_sac(SACRunConfig(task=cfg.task, total_steps=cfg.expert_train_steps, seed=cfg.seed,
                                 checkpoint_every=cfg.checkpoint_every, progress=cfg.progress), sac_cfg, run_dir)
     return load_policy(run_dir / "policy_final.pt"), {"policy_file": str(run_dir / "policy_final.pt"),
                                                       "sac_steps": run["env_steps"]}
@@ -158,7 +158,7 @@ def rollouts(task: str, policy: TanhGaussianPolicy | None, steps: int, *, seed: 
 
     def reset(k: int) -> np.ndarray:
         nonlocal started
-        o, _ = envs[k].reset(seed=_episode_seed(seed, started))
+        o, _ = envs[k].reset(seed=episode_seed(seed, started))
         started += 1
         return o
 

@@ -23,12 +23,11 @@ import numpy as np
 import torch
 
 from ptrl.data.episodes import EpisodeDataset
-from ptrl.envs.make import make_env, mujoco_state
+from ptrl.envs.make import episode_seed, make_env, mujoco_state
 from ptrl.envs.registry import get_task
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.io import atomic_path
 from ptrl.rl.buffer import ReplayBuffer
-from ptrl.rl.sac import _episode_seed
 
 MAZE_KINDS = ("diverse", "play")
 
@@ -162,7 +161,7 @@ def collect_maze(cfg: MazeCollectConfig, work: Path) -> EpisodeDataset:
     while buf.size < cfg.steps:
         start = cells[int(rng.integers(len(cells)))]
         gcell, goal = draw_goal(start)
-        ob, _ = env.reset(seed=_episode_seed(cfg.seed, started),
+        ob, _ = env.reset(seed=episode_seed(cfg.seed, started),
                           options={"reset_cell": np.array(start), "goal_cell": np.array(gcell)})
         started += 1
         u.goal = goal

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from ptrl.errors import DataError, SchemaError
-from ptrl.io import _json_default, atomic_path
+from ptrl.io import json_default, atomic_path
 
 HEADER_KEY = "__header__"
 
@@ -24,7 +24,7 @@ def write_npz(path: str | Path, header: dict[str, Any], arrays: dict[str, np.nda
               compress: bool = True) -> Path:
     """Write `arrays` plus `header` to `path` atomically (temp file + rename)."""
     path = Path(path)
-    payload = {HEADER_KEY: np.array(json.dumps(header, default=_json_default))}
+    payload = {HEADER_KEY: np.array(json.dumps(header, default=json_default))}
     for name, arr in arrays.items():
         if arr is None:
             continue

@@ -7,7 +7,8 @@ label `SKIP` (−1.0) so that nothing a teacher saw silently disappears; `valid`
 On disk: npz + JSON header (`format: ptrl.preferences`, `schema_version: 1`, teacher spec, dataset
 fingerprint, metadata). Loading against a dataset whose fingerprint differs is refused unless
 `allow_fingerprint_mismatch=True`, because the start rows would then point at other transitions.
-Converters to and from other tools' layouts live in `ptrl.data.formats`.
+Converters to and from other tools' layouts are functions of `ptrl.data.formats` (read_official_pt,
+write_official_pt, read_uni_rlhf, ...), so this module does not depend on them.
 """
 from __future__ import annotations
 
@@ -199,41 +200,6 @@ class PreferenceSet:
             check_fingerprint(prefs.dataset_fingerprint, dataset, path, allow_fingerprint_mismatch)
             prefs.validate(dataset, file=path)
         return prefs
-
-    # ------------------------------------------------------------------ other tools' layouts
-    @classmethod
-    def from_official_pt(cls, folder: str | Path, H: int | None = None, **kw: Any) -> PreferenceSet:
-        """Import the official PT `human_label/<env>/` folder (three pickles; see formats.official_pt)."""
-        from ptrl.data.formats.official_pt import read_official_pt
-
-        return read_official_pt(folder, H, **kw)
-
-    def to_official_pt(self, folder: str | Path, **kw: Any) -> Path:
-        from ptrl.data.formats.official_pt import write_official_pt
-
-        return write_official_pt(self, folder, **kw)
-
-    @classmethod
-    def from_uni_rlhf(cls, folder: str | Path, **kw: Any) -> PreferenceSet:
-        from ptrl.data.formats.uni_rlhf import read_uni_rlhf
-
-        return read_uni_rlhf(folder, **kw)
-
-    def to_uni_rlhf(self, folder: str | Path, **kw: Any) -> Path:
-        from ptrl.data.formats.uni_rlhf import write_uni_rlhf
-
-        return write_uni_rlhf(self, folder, **kw)
-
-    @classmethod
-    def from_ipl(cls, path: str | Path, dataset: EpisodeDataset, **kw: Any) -> PreferenceSet:
-        from ptrl.data.formats.ipl import read_ipl
-
-        return read_ipl(path, dataset, **kw)
-
-    def to_ipl(self, path: str | Path, dataset: EpisodeDataset, **kw: Any) -> Path:
-        from ptrl.data.formats.ipl import write_ipl
-
-        return write_ipl(self, path, dataset, **kw)
 
 
 def _as_labels(x: Any, m: int) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Tasks (registry), environment construction, and rendering of stored segments (`ptrl.envs.render`,
 imported on demand because it chooses the OpenGL backend)."""
-from ptrl.envs.make import make_env, mujoco_state, set_mujoco_state
+from ptrl.envs.make import episode_seed, make_env, mujoco_state, set_mujoco_state
 from ptrl.envs.registry import DOMAINS, TaskSpec, get_task, list_tasks, register_task
 
-__all__ = ["DOMAINS", "TaskSpec", "get_task", "list_tasks", "make_env", "mujoco_state", "register_task",
+__all__ = ["DOMAINS", "TaskSpec", "episode_seed", "get_task", "list_tasks", "make_env", "mujoco_state", "register_task",
            "set_mujoco_state"]

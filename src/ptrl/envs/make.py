@@ -21,6 +21,12 @@ def _ensure_registered(spec: TaskSpec) -> None:
                           field="task", found=spec.name)
 
 
+def episode_seed(seed: int, episode: int) -> int:
+    """Reset seed of episode `episode` of a run seeded `seed` (SAC, PEBBLE, collection): reproducible,
+    and independent of where a run was resumed. Evaluation keeps the official rule, seed + i."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
 def make_env(task: str | TaskSpec, *, render: bool = False, width: int = 480, height: int = 480,
              **kwargs: Any):
     """`gym.make` of the task, with its registered kwargs (and an offscreen rgb renderer if asked)."""
@@ -30,7 +36,7 @@ def make_env(task: str | TaskSpec, *, render: bool = False, width: int = 480, he
     _ensure_registered(spec)
     kw = {**spec.make_kwargs, **kwargs}
     if render:
-        import ptrl.envs.render  # noqa: F401  (sets MUJOCO_GL / PYOPENGL_PLATFORM before a context exists)
+        import ptrl.envs.gl  # noqa: F401  (sets MUJOCO_GL / PYOPENGL_PLATFORM before a context exists)
 
         kw.update(render_mode="rgb_array", width=width, height=height)
     return gym.make(spec.gym_id, max_episode_steps=spec.max_episode_steps, **kw)

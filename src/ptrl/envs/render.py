@@ -4,9 +4,8 @@ Each frame is `env.unwrapped.set_state(qpos[t], qvel[t])` followed by an offscre
 (Mesa llvmpipe through EGL, or OSMesa). No physics is stepped, so a frame depends only on the
 stored state: the same row always gives the same picture, whatever was rendered before it.
 
-The OpenGL backend is chosen when this module is imported, before MuJoCo creates a context:
-`MUJOCO_GL` (egl if libEGL loads, else osmesa) and `PYOPENGL_PLATFORM` (same value) are set
-only when the user has not set them.
+The OpenGL backend is chosen when this module is imported, before MuJoCo creates a context
+(`ptrl.envs.gl`: `MUJOCO_GL` and `PYOPENGL_PLATFORM`, set only when the user has not set them).
 """
 from __future__ import annotations
 
@@ -21,21 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ptrl.envs.gl import GL_BACKEND
+from ptrl.envs.make import make_env, set_mujoco_state
 from ptrl.errors import ConfigError, DataError
 from ptrl.io import atomic_path
 
 
-def _choose_gl_backend() -> str:
-    if "MUJOCO_GL" in os.environ:
-        backend = os.environ["MUJOCO_GL"]
-    else:
-        backend = "egl" if ctypes.util.find_library("EGL") else "osmesa"
-        os.environ["MUJOCO_GL"] = backend
-    os.environ.setdefault("PYOPENGL_PLATFORM", backend if backend in ("egl", "osmesa") else "")
-    return backend
-
-
-GL_BACKEND = _choose_gl_backend()
 
 #: Reduced shadow quality (feasibility.md §2): ~3x faster than MuJoCo's default on llvmpipe.
 SHADOW_SIZE = 1024
@@ -53,7 +43,6 @@ _GL_LOCK = threading.RLock()
 # ---------------------------------------------------------------------- renderer
 def _render_env(task: str, width: int, height: int):
     """One cached offscreen environment per (task, size); reusing it avoids new GL contexts."""
-    from ptrl.envs.make import make_env
     from ptrl.envs.registry import get_task
 
     key = (task, width, height)
@@ -130,7 +119,6 @@ def gl_available() -> tuple[bool, str]:
 def render_state(task: str, qpos: np.ndarray, qvel: np.ndarray, *, width: int = 480, height: int = 480,
                  goal: np.ndarray | None = None) -> np.ndarray:
     """One frame (h, w, 3) uint8 of a MuJoCo state."""
-    from ptrl.envs.make import set_mujoco_state
     from ptrl.envs.registry import get_task
 
     with _GL_LOCK:
@@ -174,8 +162,7 @@ _DIMS: dict[str, tuple[int, int]] = {}
 
 def _model_dims(task: str) -> tuple[int, int]:
     if task not in _DIMS:
-        from ptrl.envs.make import make_env
-
+    
         env = make_env(task)
         m = _mujoco_model(env)
         _DIMS[task] = (int(m.nq), int(m.nv))

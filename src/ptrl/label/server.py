@@ -91,7 +91,8 @@ def serve(cfg: ServeConfig) -> None:
     uvicorn.run(app, host=cfg.host, port=cfg.port, log_level="warning")
 
 
-def _pick_project(db: Database, name: str | None) -> store.ProjectInfo:
+def pick_project(db: Database, name: str | None) -> store.ProjectInfo:
+    """The project called `name`, or the only one in the database when `name` is None."""
     if name is not None:
         return store.get_project(db, name)
     projects = store.list_projects(db)
@@ -106,7 +107,7 @@ def export_project(db_url: str, out: Path, *, project: str | None = None, majori
     from ptrl.label.export import write_export
 
     db = Database(db_url)
-    return write_export(db, _pick_project(db, project).id, out, majority=majority)
+    return write_export(db, pick_project(db, project).id, out, majority=majority)
 
 
 def agreement_project(db_url: str, out: Path, *, project: str | None = None, teacher: str | None = None,
@@ -118,7 +119,7 @@ def agreement_project(db_url: str, out: Path, *, project: str | None = None, tea
     from ptrl.label.export import agreement_report, label_rows, report_csv
 
     db = Database(db_url)
-    p = _pick_project(db, project)
+    p = pick_project(db, project)
     rows = label_rows(db, p.id)
     tl = None
     if teacher is not None:

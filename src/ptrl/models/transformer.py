@@ -203,7 +203,7 @@ class CausalSelfAttention(nn.Module):
         return self.resid_dropout.mask_only(proj)
 
 
-class MLP(nn.Module):
+class FeedForward(nn.Module):
     """Dense(4d) → ReLU → Dense(d) → dropout; no dropout between the two Dense (GPT2MLP_0)."""
 
     def __init__(self, config: PTConfig) -> None:
@@ -229,7 +229,7 @@ class Block(nn.Module):
         self.ln_1 = nn.LayerNorm(d, eps=eps)
         self.attn = CausalSelfAttention(config)
         self.ln_2 = nn.LayerNorm(d, eps=eps)
-        self.mlp = MLP(config)
+        self.mlp = FeedForward(config)
 
     def forward(self, h: torch.Tensor, pad_bias: torch.Tensor | None, state_only: bool = False) -> torch.Tensor:
         """h (B, 2H, d) → (B, 2H, d), or (B, H, d) at the state tokens when state_only (fast path)."""

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ptrl.checkpoint import recorded_segment_length
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.errors import ConfigError, DataError
 from ptrl.models.base import RewardModel
@@ -138,6 +139,7 @@ def window_from_checkpoint(path: str | Path) -> int | None:
         info: dict[str, Any] = json.loads(info_path.read_text())
     except (OSError, ValueError):
         return None
+    return recorded_segment_length(info)
     for where in (info, info.get("extra", {})):
         prefs = where.get("preferences") if isinstance(where, dict) else None
         if isinstance(prefs, dict) and prefs.get("segment_length"):

@@ -22,6 +22,9 @@ R_min / R_max over episodes, L_τ the length of the transition's own episode, T 
   that every per-step reward is ≥ 0. The offset no longer decides the sign, but it still enters the
   scale through R_max − R_min when episodes differ in length (an offset c adds c·L_τ to R_τ).
 - ``none`` — r̂ unchanged.
+
+`normalize_true_rewards` is the IQL scripts' recipe for the *task* reward, and `iql_rewards` picks
+between the two: it is the one function that makes the rewards IQL trains on (CLI and pipeline).
 """
 from __future__ import annotations
 
@@ -107,3 +110,55 @@ def check_method(method: str, field: str = "method") -> str:
         raise ConfigError("unknown reward normalisation", field=field, found=repr(method),
                           expected=f"one of {list(METHODS)} (docs/results.md compares them)")
     return method
+
+
+def normalize_true_rewards(dataset: EpisodeDataset, domain: str) -> np.ndarray:
+    """The IQL recipe for *task* rewards (train_offline.py, the true-reward baseline, docs/fidelity.md).
+
+    locomotion / maze2d: r / (R_max − R_min) · 1000 over episode returns; antmaze: r − 1; adroit and
+    robomimic: unchanged. (Relabelled rewards use `ptrl.relabel.normalize` instead.)
+    """
+    r = dataset.rewards.astype(np.float64)
+    if domain in ("locomotion", "maze2d"):
+        returns = dataset.episode_returns
+        spread = float(returns.max() - returns.min())
+        if not spread > 0:
+            raise DataError("all episode returns are equal, so the reward scale is undefined",
+                            file=dataset.source, field="rewards", found=f"R_min = R_max = {returns.min()}")
+        return (r / spread * 1000.0).astype(np.float32)
+    if domain == "antmaze":
+        return (r - 1.0).astype(np.float32)
+    if domain in ("adroit", "robomimic"):
+        return r.astype(np.float32)
+    raise ConfigError("unknown domain", field="domain", found=repr(domain),
+                      expected="locomotion, maze2d, antmaze, adroit or robomimic")
+
+
+def iql_rewards(dataset: EpisodeDataset, domain: str, max_episode_steps: int, *,
+                relabelled: np.ndarray | None = None, method: str = "auto",
+                field: str = "normalize") -> tuple[np.ndarray, str]:
+    """(the rewards IQL trains on, a one-line description of how they were made).
+
+    relabelled None: the task reward, with the IQL recipe (`method` "auto") or raw ("none").
+    relabelled given: r̂ normalised with `method` ("auto" = DEFAULT_METHOD; "none" = unchanged).
+    `field` names the option in errors ("--normalize", "relabel.normalize").
+    """
+    if method not in ("auto", *METHODS):
+        raise ConfigError("unknown normalisation", field=field, found=method,
+                          expected=f"'auto' or one of {list(METHODS)}")
+    if relabelled is None:
+        if method not in ("auto", "none"):
+            raise ConfigError("this normalisation is for relabelled rewards", field=field, found=method,
+                              expected="relabelled rewards as well, or 'auto' / 'none' for the task reward")
+        if method == "none":
+            return dataset.rewards.astype(np.float32), "task reward, not normalised"
+        return normalize_true_rewards(dataset, domain), "task reward, the IQL recipe"
+    r = np.asarray(relabelled)
+    if r.shape != (len(dataset),):
+        raise DataError("rewards do not match the dataset", file=dataset.source, field="rewards", found=r.shape,
+                        expected=f"({len(dataset)},)")
+    if method == "none":
+        return r.astype(np.float32), "relabelled, not normalised"
+    method = DEFAULT_METHOD if method == "auto" else method
+    out = normalize(r, dataset, domain, max_episode_steps, method=method)
+    return out, f"relabelled, normalised with '{method}'"

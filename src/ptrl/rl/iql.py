@@ -157,28 +157,6 @@ def previous_rewards(dataset: EpisodeDataset, rewards: np.ndarray | None = None)
     return prev
 
 
-def normalize_true_rewards(dataset: EpisodeDataset, domain: str) -> np.ndarray:
-    """The IQL recipe for *task* rewards (train_offline.py, the true-reward baseline, pt_official.md §4.2).
-
-    locomotion / maze2d: r / (R_max − R_min) · 1000 over episode returns; antmaze: r − 1; adroit and
-    robomimic: unchanged. (Relabelled rewards use `ptrl.relabel.normalize` instead.)
-    """
-    r = dataset.rewards.astype(np.float64)
-    if domain in ("locomotion", "maze2d"):
-        returns = dataset.episode_returns
-        spread = float(returns.max() - returns.min())
-        if not spread > 0:
-            raise DataError("all episode returns are equal, so the reward scale is undefined",
-                            file=dataset.source, field="rewards", found=f"R_min = R_max = {returns.min()}")
-        return (r / spread * 1000.0).astype(np.float32)
-    if domain == "antmaze":
-        return (r - 1.0).astype(np.float32)
-    if domain in ("adroit", "robomimic"):
-        return r.astype(np.float32)
-    raise ConfigError("unknown domain", field="domain", found=repr(domain),
-                      expected="locomotion, maze2d, antmaze, adroit or robomimic")
-
-
 @dataclasses.dataclass
 class TransitionTable:
     """All trainable transitions as one float32 table (M, W) with columns [s | a | r | mask | s'].
@@ -256,8 +234,8 @@ def _orthogonal(shape: tuple[int, int], gain: float, generator: torch.Generator)
     return w
 
 
-class MLP(nn.Module):
-    """ReLU MLP, every layer orthogonal(√2) with zero bias (common.py `MLP` / `default_init`).
+class IQLMLP(nn.Module):
+    """ReLU MLP, every layer orthogonal(√2) with zero bias (the official common.py `MLP` / `default_init`).
 
     `activate_final` keeps the ReLU (and dropout) after the last layer, as the policy trunk does.
     Dropout draws its mask from an explicit generator so runs (and resumed runs) repeat exactly.
@@ -284,7 +262,7 @@ class MLP(nn.Module):
         return x
 
 
-class EnsembleCritic(nn.Module):
+class IQLCriticEnsemble(nn.Module):
     """E critics Q_e(s, a) with stacked weights: one batched matmul per hidden layer → (E, B).
 
     Hidden weights are (E, in, out) for `baddbmm`; the 1-wide output layer is an elementwise
@@ -317,8 +295,8 @@ class GaussianPolicy(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], generator: torch.Generator,
                  dropout: float | None, log_std_min: float, log_std_max: float) -> None:
         super().__init__()
-        self.trunk = MLP([obs_dim, *hidden], generator, activate_final=True, dropout=dropout)
-        self.mean = MLP([hidden[-1], act_dim], generator)  # orthogonal(√2) as `default_init()`
+        self.trunk = IQLMLP([obs_dim, *hidden], generator, activate_final=True, dropout=dropout)
+        self.mean = IQLMLP([hidden[-1], act_dim], generator)  # orthogonal(√2) as `default_init()`
         self.log_std = nn.Parameter(torch.zeros(act_dim))
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
 
@@ -427,10 +405,10 @@ class IQL:
         h = config.hidden_dims
         self.actor = GaussianPolicy(obs_dim, act_dim, h, init, config.dropout, config.log_std_min,
                                     config.log_std_max)
-        self.critic = EnsembleCritic(obs_dim + act_dim, h, init)
-        self.target_critic = EnsembleCritic(obs_dim + act_dim, h, init).requires_grad_(False)
+        self.critic = IQLCriticEnsemble(obs_dim + act_dim, h, init)
+        self.target_critic = IQLCriticEnsemble(obs_dim + act_dim, h, init).requires_grad_(False)
         self.target_critic.load_state_dict(self.critic.state_dict())  # same key → same init
-        self.value = MLP([obs_dim, *h, 1], init)
+        self.value = IQLMLP([obs_dim, *h, 1], init)
         self._value = FlatParameters(self.value)
         self._critic = FlatParameters(self.critic)
         self._actor = FlatParameters(self.actor)

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ptrl.envs.make import episode_seed, make_env, mujoco_state
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.io import atomic_path, write_json_atomic
 from ptrl.rl.buffer import ReplayBuffer
@@ -163,7 +164,7 @@ def load_policy(path: str | Path) -> TanhGaussianPolicy:
 
 # ---------------------------------------------------------------------- training loop
 @dataclasses.dataclass
-class TrainConfig:
+class SACRunConfig:
     """How long to train and what to record (the agent's own settings live in SACConfig)."""
 
     task: str = "hopper"
@@ -181,12 +182,7 @@ class TrainConfig:
 _EVAL_HEADER = ("env_steps", "eval_return_mean", "eval_return_std")
 
 
-def _episode_seed(seed: int, episode: int) -> int:
-    """Each episode's reset seed: reproducible and independent of where a run was resumed."""
-    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
-
-
-def train_sac(cfg: TrainConfig, sac_cfg: SACConfig | None = None, run_dir: str | Path | None = None, *,
+def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str | Path | None = None, *,
               reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], float] | None = None,
               on_episode: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Train SAC on `cfg.task`, resuming from `run_dir/checkpoint` if one exists.
@@ -197,7 +193,6 @@ def train_sac(cfg: TrainConfig, sac_cfg: SACConfig | None = None, run_dir: str |
     replaces the environment reward for learning (env rewards are still stored and logged).
     Returns the result dict (also in result.json); `buffer` holds the ReplayBuffer.
     """
-    from ptrl.envs.make import make_env, mujoco_state
 
     torch.set_num_threads(1)
     sac_cfg = sac_cfg or SACConfig()
@@ -224,7 +219,7 @@ def train_sac(cfg: TrainConfig, sac_cfg: SACConfig | None = None, run_dir: str |
         if cfg.eval_every and not (run / "eval.csv").exists():
             _rewrite_csv(run / "eval.csv", [], header=_EVAL_HEADER)
     recent = deque((r for _, r, *_ in st["curve"][-cfg.stop_window:]), maxlen=cfg.stop_window)
-    obs, _ = env.reset(seed=_episode_seed(cfg.seed, st["episodes"]))
+    obs, _ = env.reset(seed=episode_seed(cfg.seed, st["episodes"]))
     ep_ret, ep_len, last_ckpt = 0.0, 0, st["step"]
     metrics: dict[str, float] = {}
     t0 = time.perf_counter() - st["wall"]
@@ -264,7 +259,7 @@ def train_sac(cfg: TrainConfig, sac_cfg: SACConfig | None = None, run_dir: str |
                 st["cut_step"] = step
                 if run is not None:
                     agent.save_policy(run / "policy_cut.pt")
-            obs, _ = env.reset(seed=_episode_seed(cfg.seed, st["episodes"]))
+            obs, _ = env.reset(seed=episode_seed(cfg.seed, st["episodes"]))
             ep_ret, ep_len = 0.0, 0
             if cfg.eval_every and step // cfg.eval_every > (step - row[2]) // cfg.eval_every:
                 m, s = evaluate_policy(agent, cfg.task, cfg.eval_episodes, seed=10_000 + step)
@@ -303,13 +298,12 @@ def train_sac(cfg: TrainConfig, sac_cfg: SACConfig | None = None, run_dir: str |
 def evaluate_policy(agent: SAC | TanhGaussianPolicy, task: str, episodes: int = 5, seed: int = 0,
                     deterministic: bool = True) -> tuple[float, float]:
     """Mean and std of the return over `episodes` episodes (deterministic actions by default)."""
-    from ptrl.envs.make import make_env
 
     env = make_env(task)
     actor = agent.actor if isinstance(agent, SAC) else agent
     rets = []
     for e in range(episodes):
-        obs, _ = env.reset(seed=_episode_seed(seed, e))
+        obs, _ = env.reset(seed=episode_seed(seed, e))
         done, ret = False, 0.0
         while not done:
             with torch.inference_mode():
@@ -360,7 +354,7 @@ def _rewrite_csv(path: Path, rows: list, header=("env_steps", "episode_return", 
             w.writerows(rows)
 
 
-def _progress(cfg: TrainConfig, initial: int):
+def _progress(cfg: SACRunConfig, initial: int):
     if not cfg.progress:
         return None
     from tqdm import tqdm

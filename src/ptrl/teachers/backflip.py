@@ -20,9 +20,7 @@ from typing import Any
 import numpy as np
 
 from ptrl.errors import ConfigError, DataError
-from ptrl.teachers import builtin as _builtin  # noqa: F401  (built-ins first: make_teacher loads them only if none are registered)
 from ptrl.teachers.criteria import CriterionTeacher
-from ptrl.teachers.spec import register_teacher
 
 TWO_PI = 2.0 * math.pi
 #: What the labelling app tells humans in the backflip experiment (the same criterion, in words).
@@ -106,6 +104,3 @@ def backflip_teacher(tie_margin: float = 0.02, **options: Any) -> CriterionTeach
                           expected="'back' or 'any'")
     return CriterionTeacher(functools.partial(backflip_score, **options), tie_margin, name="backflip",
                             options=options)
-
-
-register_teacher("backflip", backflip_teacher)

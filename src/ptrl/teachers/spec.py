@@ -1,22 +1,13 @@
-"""`make_teacher(spec)`: build a teacher from a short string such as "oracle:ties=equal".
+"""The teacher spec grammar: a short string such as "oracle:ties=equal" (`make_teacher` is in `registry`).
 
 Grammar: `name[:key=value[,key=value...]]`. Values are parsed as int, float, bool or str. The
 teacher's own `spec` property writes the canonical form back, which is what PreferenceSet records.
 """
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 from ptrl.errors import ConfigError
-from ptrl.teachers.base import Teacher
-
-_BUILDERS: dict[str, Callable[..., Teacher]] = {}
-
-
-def register_teacher(name: str, builder: Callable[..., Teacher]) -> None:
-    """Make `name` available to make_teacher; `builder(**options)` returns the teacher."""
-    _BUILDERS[name] = builder
 
 
 def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
@@ -30,23 +21,6 @@ def parse_spec(spec: str) -> tuple[str, dict[str, Any]]:
                               expected="name[:key=value,...], e.g. 'stochastic:beta=1.0'")
         options[key.strip()] = _parse_value(value.strip())
     return name.strip(), options
-
-
-def make_teacher(spec: str) -> Teacher:
-    """Teacher from a spec string; see `available_teachers()` for the names."""
-    _ensure_builtins()
-    name, options = parse_spec(spec)
-    if name not in _BUILDERS:
-        raise ConfigError("unknown teacher", field="teacher", found=repr(name), expected=available_teachers())
-    try:
-        return _BUILDERS[name](**options)
-    except TypeError as exc:
-        raise ConfigError(f"bad options for teacher {name!r} ({exc})", field="teacher", found=repr(spec)) from None
-
-
-def available_teachers() -> list[str]:
-    _ensure_builtins()
-    return sorted(_BUILDERS)
 
 
 def format_options(name: str, options: dict[str, Any]) -> str:
@@ -74,9 +48,3 @@ def _format_value(v: Any) -> str:
     if isinstance(v, float):
         return repr(v)
     return str(v)
-
-
-def _ensure_builtins() -> None:
-    if _BUILDERS:
-        return
-    from ptrl.teachers import builtin  # noqa: F401  (registers the built-in teachers)

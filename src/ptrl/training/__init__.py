@@ -1,6 +1,7 @@
 """Reward-model training: preference loss, official optimisers, resumable loop, presets."""
 from ptrl.training import presets
 from ptrl.training.config import TrainConfig
+from ptrl.training.ensemble import RewardEnsemble
 from ptrl.training.loss import expected_calibration_error, preference_loss, preference_metrics
 from ptrl.training.optim import make_optimizer, make_schedule
 from ptrl.training.schedule import Constant, WarmupCosine
@@ -17,6 +18,7 @@ from ptrl.training.trainer import (
 __all__ = [
     "Constant",
     "PairBatch",
+    "RewardEnsemble",
     "RewardTrainer",
     "TrainConfig",
     "TrainResult",

@@ -13,7 +13,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from ptrl.io import _json_default, write_text_atomic
+from ptrl.io import json_default, write_text_atomic
 
 #: CSV columns, in order (a record's other keys go to JSONL only).
 CSV_COLUMNS = ("epoch", "step", "lr", "train_loss", "train_accuracy", "val_loss", "val_accuracy", "val_ece",
@@ -75,7 +75,7 @@ class MetricsLog:
 
 def _json_line(record: dict[str, Any]) -> str:
     clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in record.items()}
-    return json.dumps(clean, default=_json_default) + "\n"
+    return json.dumps(clean, default=json_default) + "\n"
 
 
 def _csv_row(record: dict[str, Any]) -> list[Any]:

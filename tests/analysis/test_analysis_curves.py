@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from ptrl.envs.bench import best_moving_average, read_curve, window_means
+from ptrl.analysis.curves import best_moving_average, read_curve, window_means
 
 
 def test_window_means_take_episodes_ending_in_the_window():

@@ -1,8 +1,7 @@
 """Speed of the pieces that dominate dataset generation and labelling: env steps, policy rollouts,
-SAC updates, rendering. `python -m ptrl.envs.bench [--json]` (one torch thread, a few seconds each).
+SAC updates, rendering. `python benchmarks/env_speed.py [--json]` (one torch thread, a few seconds each).
 
 Prints /proc/loadavg before and after, since on a shared machine the numbers depend on the load.
-The curve helpers at the end serve `benchmarks/sac_yardstick.py` (SAC runs against SB3's).
 """
 from __future__ import annotations
 
@@ -11,7 +10,6 @@ import json
 import os
 import platform
 import time
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -78,10 +76,10 @@ def sac_updates_per_s(n: int = 300) -> float:
 
 def sac_env_steps_per_s(steps: int = 1500) -> float:
     """The full training loop (1 update per env step, after 100 random steps)."""
-    from ptrl.rl.sac import SACConfig, TrainConfig, train_sac
+    from ptrl.rl.sac import SACConfig, SACRunConfig, train_sac
 
     t0 = time.perf_counter()
-    train_sac(TrainConfig(total_steps=steps, progress=False), SACConfig(), None)
+    train_sac(SACRunConfig(total_steps=steps, progress=False), SACConfig(), None)
     return steps / (time.perf_counter() - t0)
 
 
@@ -109,37 +107,6 @@ def render_fps(size: int, frames: int = 60) -> tuple[float, float]:
         render.write_mp4(imgs, Path(d) / "x.mp4")
         enc = time.perf_counter() - t1
     return fps, enc
-
-
-def read_curve(path: str | Path) -> np.ndarray:
-    """A training curve as (episodes, 2): env steps at each episode end, and its return.
-
-    Reads a `train_sac` curve.csv or, for a .json file, the SB3 meta.json `training_curve`."""
-    import csv
-
-    path = Path(path)
-    if path.suffix == ".json":
-        return np.array(json.loads(path.read_text())["training_curve"]["rows"], dtype=float).reshape(-1, 2)
-    rows = list(csv.DictReader(open(path)))
-    return np.array([[float(r["env_steps"]), float(r["episode_return"])] for r in rows], dtype=float).reshape(-1, 2)
-
-
-def window_means(curve: np.ndarray, steps: Sequence[int], window: int = 10_000) -> np.ndarray:
-    """Mean return of the episodes that ended in (s − window, s], for each s (nan where none did)."""
-    out = np.full(len(steps), np.nan)
-    for i, s in enumerate(steps):
-        sel = curve[(curve[:, 0] > s - window) & (curve[:, 0] <= s), 1]
-        if sel.size:
-            out[i] = sel.mean()
-    return out
-
-
-def best_moving_average(curve: np.ndarray, n: int = 10, until: float | None = None) -> float:
-    """Highest mean of n consecutive training returns (episodes ending at or before `until`)."""
-    r = curve[curve[:, 0] <= until, 1] if until is not None else curve[:, 1]
-    if r.size < n:
-        return float("nan")
-    return float(np.convolve(r, np.ones(n) / n, mode="valid").max())
 
 
 def main() -> None:

@@ -13,7 +13,6 @@ import copy
 import dataclasses
 import json
 import shutil
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,9 @@ import numpy as np
 
 from ptrl.errors import ConfigError
 from ptrl.io import write_text_atomic
-from ptrl.pipeline import PipelineConfig, apply_override, config_from_dict, run_pipeline
+from ptrl.configfile import apply_override, read_toml
+from ptrl.pipeline.config import PipelineConfig, config_from_dict
+from ptrl.pipeline.run import run_pipeline
 from ptrl.relabel.normalize import DEFAULT_METHOD, check_method
 
 
@@ -47,12 +48,7 @@ def load_study(path: str | Path, overrides: Sequence[str] = (), normalize: Seque
                tasks: Sequence[str] | None = None) -> Study:
     """Read and validate a study config; `overrides` ("key=value") apply to every cell."""
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"cannot read the study config ({exc.strerror})", file=path) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"not valid TOML ({exc})", file=path) from None
+    raw = read_toml(path)
     unknown = sorted(set(raw) - {"common", "tasks", "study"})
     if unknown:
         raise ConfigError("unknown top-level table", file=path, field=unknown[0],

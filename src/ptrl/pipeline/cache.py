@@ -1,0 +1,95 @@
+"""The stage cache: a stage runs unless its `done.json` holds the same key (a hash of its inputs).
+
+A stage's key hashes its own configuration and the keys of the stages it reads, so changing one
+setting re-runs that stage and everything downstream of it, nothing else (docs/pipeline.md, "Resuming").
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import shutil
+import sys
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from ptrl.io import write_json_atomic
+
+__all__ = ["StageRecord", "Stages", "now", "stage_key"]
+
+
+@dataclasses.dataclass(frozen=True)
+class StageRecord:
+    """What happened to one stage in this invocation (tests and the CLI summary read these)."""
+
+    stage: str  # e.g. "reward/pt/seed0"
+    ran: bool  # False: skipped, its done.json key matched
+    seconds: float
+
+
+def stage_key(inputs: Mapping[str, Any]) -> str:
+    """The stage's identity: sha256 of its canonical JSON inputs (own config + upstream keys)."""
+    blob = json.dumps(inputs, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+class Stages:
+    """Runs stages under RUN_DIR, skipping those whose done.json key matches.
+
+    A stage's folder also gets `started.json` with the key when it begins, so a stage function can
+    tell a resumable half-finished attempt (same key: continue from its checkpoint) from outputs of
+    a different configuration (cleared first).
+    """
+
+    def __init__(self, run_dir: Path, log: Callable[[str], None] | None = None) -> None:
+        self.run_dir = Path(run_dir)
+        self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+        self.records: list[StageRecord] = []
+
+    def done(self, name: str) -> dict[str, Any] | None:
+        path = self.run_dir / name / "done.json"
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def run(self, name: str, inputs: Mapping[str, Any], fn: Callable[[Path, bool], Mapping[str, Any]]) -> dict[str, Any]:
+        """Run `fn(folder, resume)` unless done with the same key; return the stage's info dict.
+
+        `fn` writes its outputs into `folder` and returns JSON-able info (numbers downstream stages
+        and the report need); `resume` is True when an interrupted attempt with the same key exists.
+        """
+        key = stage_key(inputs)
+        folder = self.run_dir / name
+        previous = self.done(name)
+        if previous is not None and previous.get("key") == key:
+            self.records.append(StageRecord(name, False, 0.0))
+            return previous
+        started = folder / "started.json"
+        resume = False
+        if folder.exists():
+            try:
+                resume = previous is None and json.loads(started.read_text()).get("key") == key
+            except (OSError, ValueError):
+                resume = False
+            if not resume:
+                shutil.rmtree(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(started, {"stage": name, "key": key, "started_at": now()})
+        self.log(f"[{name}] {'resuming' if resume else 'running'}")
+        t0, c0 = time.perf_counter(), time.process_time()
+        info = dict(fn(folder, resume))
+        seconds = time.perf_counter() - t0
+        # CPU seconds too: on a shared machine they say what the stage costs, wall time says how busy it was.
+        record = {"stage": name, "key": key, "inputs": dict(inputs), "info": info, "seconds": round(seconds, 3),
+                  "cpu_seconds": round(time.process_time() - c0, 3), "finished_at": now()}
+        write_json_atomic(folder / "done.json", record)
+        self.records.append(StageRecord(name, True, seconds))
+        self.log(f"[{name}] done in {seconds:.1f} s")
+        return record
+
+
+def now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())

@@ -1,0 +1,209 @@
+"""The pipeline's configuration: one dataclass per TOML table, validated with errors that name the key.
+
+Defaults are the paper's; `configs/*.toml` hold the shipped jobs and docs/pipeline.md explains every key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from ptrl.configfile import apply_override, apply_overrides, build_dataclass, read_toml
+from ptrl.envs.registry import get_task
+from ptrl.errors import ConfigError
+from ptrl.relabel.normalize import check_method
+
+__all__ = ["CollectSpec", "DatasetConfig", "EvaluateConfig", "IQLStageConfig", "LEARNED_METHODS", "METHODS",
+           "PipelineConfig", "QueriesConfig", "RelabelConfig", "ReportConfig", "RewardConfig", "TeacherConfig",
+           "apply_override", "config_from_dict", "load_config"]
+
+LEARNED_METHODS = ("pt", "mr", "nmr")
+METHODS = (*LEARNED_METHODS, "task-reward")
+
+
+@dataclasses.dataclass
+class CollectSpec:
+    """How to make a dataset with `ptrl collect` when no file is given (the D4RL-style recipe of docs/data.md)."""
+
+    task: str = "hopper"
+    kind: str = "medium-replay"
+    steps: int = 20_000
+    seed: int = 0
+    options: dict[str, Any] = dataclasses.field(default_factory=dict)  # passed on to ptrl.collect
+
+
+@dataclasses.dataclass
+class DatasetConfig:
+    """Where the offline dataset comes from.
+
+    `path`: a D4RL-layout hdf5 / Minari folder / ptrl npz; relative paths are resolved against the
+    config file's folder. `collect`: a dataset spec made with `ptrl collect` into RUN_DIR/dataset/
+    when `path` is empty or does not exist (so a config can prefer a shipped file and fall back).
+    `flatten`: "none" keeps every row; "d4rl-qlearning" is `d4rl.qlearning_dataset`'s row layout
+    (what the official IQL code trains on and the released label indices point into).
+    """
+
+    path: str = ""
+    collect: CollectSpec | None = None
+    flatten: str = "none"
+
+
+@dataclasses.dataclass
+class QueriesConfig:
+    """Segment-pair queries shown to the teacher."""
+
+    num_queries: int = 500  # paper §5.1 / released human labels: 500 queries for hopper-medium-replay
+    segment_length: int = 100  # paper §5.1: H = 100
+    heldout: int = 100  # ptrl addition: extra queries never trained on, for accuracy and Figure 3
+    seed: int = 0  # one query set for all seeds, as the paper's single human-labelled set
+
+
+@dataclasses.dataclass
+class TeacherConfig:
+    """Who answers the queries: a `ptrl.teachers.make_teacher` spec, or an existing PreferenceSet."""
+
+    spec: str = "oracle"
+    seed: int = 0
+    preferences: str = ""  # path to a PreferenceSet file (e.g. imported human labels); skips sampling
+
+
+@dataclasses.dataclass
+class RewardConfig:
+    """Reward-model training: a `ptrl.training` preset plus per-method overrides.
+
+    `preset` "paper" are the paper's sizes; "cpu" trains in minutes here. `pt`, `mr`, `nmr` are
+    tables of keyword overrides given to `train_reward_model` for that method only.
+    """
+
+    preset: str = "paper"
+    pt: dict[str, Any] = dataclasses.field(default_factory=dict)
+    mr: dict[str, Any] = dataclasses.field(default_factory=dict)
+    nmr: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class RelabelConfig:
+    """How the learned reward replaces the dataset reward (pt_official.md §4.1–§4.2)."""
+
+    mode: str = "last"  # official --label_mode default
+    diff: bool = False  # official --use_diff default
+    window: int = 0  # 0: the model's training segment length (ptrl default; the code's flag says 25)
+    # ptrl.relabel.normalize method: "official" (train_offline.py's per-domain scale), "paper",
+    # "minmax", "shifted" or "none"; the default is chosen by the study in docs/results.md.
+    # TOML `true` / `false` (the older boolean key) mean "official" / "none".
+    normalize: str = "minmax"
+
+
+@dataclasses.dataclass
+class IQLStageConfig:
+    """Offline RL with IQL; `overrides` go to `IQLConfig.for_domain(domain)` (e.g. batch_size)."""
+
+    steps: int = 1_000_000  # official --max_steps
+    eval_interval: int = 5_000  # official README, MuJoCo
+    eval_episodes: int = 10  # official README, MuJoCo
+    overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class EvaluateConfig:
+    """The final evaluation of each trained policy (deterministic, as `evaluation.evaluate`)."""
+
+    episodes: int = 10  # official --eval_episodes (MuJoCo)
+    seed: int = 10_000  # offset added to the run's seed so evaluation never reuses training seeds
+
+
+@dataclasses.dataclass
+class ReportConfig:
+    """What `ptrl report` shows for chosen held-out segments (Figure 3 and videos)."""
+
+    segments: int = 3  # this many highest- and this many lowest-return held-out segments
+    video: bool = True  # render MP4s with the w_t rim when the dataset has qpos/qvel
+    video_size: int = 256
+
+
+@dataclasses.dataclass
+class PipelineConfig:
+    """The whole job. Defaults are the paper's (Hopper, 500 queries, H = 100, 1M IQL steps, 8 seeds)."""
+
+    name: str = "pt-iql"
+    task: str = "hopper"
+    methods: list[str] = dataclasses.field(default_factory=lambda: ["task-reward", "mr", "nmr", "pt"])
+    seeds: list[int] = dataclasses.field(default_factory=lambda: list(range(8)))  # paper: 8 runs
+    workers: int = 1  # (method, seed) chains run in this many processes, one torch thread each
+    torch_threads: int = 0  # 0: torch's default when workers == 1, else 1
+    dataset: DatasetConfig = dataclasses.field(default_factory=DatasetConfig)
+    queries: QueriesConfig = dataclasses.field(default_factory=QueriesConfig)
+    teacher: TeacherConfig = dataclasses.field(default_factory=TeacherConfig)
+    reward: RewardConfig = dataclasses.field(default_factory=RewardConfig)
+    relabel: RelabelConfig = dataclasses.field(default_factory=RelabelConfig)
+    iql: IQLStageConfig = dataclasses.field(default_factory=IQLStageConfig)
+    evaluate: EvaluateConfig = dataclasses.field(default_factory=EvaluateConfig)
+    report: ReportConfig = dataclasses.field(default_factory=ReportConfig)
+    base_dir: str = ""  # folder relative paths resolve against (the config file's); set by load_config
+
+    def validate(self, file: str | Path | None = None) -> PipelineConfig:
+        """Check values that the types alone do not; raise ConfigError naming the key."""
+        try:
+            get_task(self.task)
+        except ConfigError as exc:
+            raise ConfigError(str(exc), file=file) from None
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise ConfigError("unknown method", file=file, field="methods", found=bad or "[]",
+                              expected=f"a non-empty list from {list(METHODS)}")
+        if len(set(self.methods)) != len(self.methods):
+            raise ConfigError("a method is listed twice", file=file, field="methods", found=self.methods)
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError("seeds must be a non-empty list of distinct integers", file=file, field="seeds",
+                              found=self.seeds)
+        for key, value, lo in (("workers", self.workers, 1), ("queries.num_queries", self.queries.num_queries, 1),
+                               ("queries.segment_length", self.queries.segment_length, 1),
+                               ("queries.heldout", self.queries.heldout, 0), ("iql.steps", self.iql.steps, 1),
+                               ("iql.eval_interval", self.iql.eval_interval, 1),
+                               ("iql.eval_episodes", self.iql.eval_episodes, 0),
+                               ("evaluate.episodes", self.evaluate.episodes, 1),
+                               ("relabel.window", self.relabel.window, 0), ("report.segments", self.report.segments, 0),
+                               ("torch_threads", self.torch_threads, 0)):
+            if value < lo:
+                raise ConfigError("value too small", file=file, field=key, found=value, expected=f">= {lo}")
+        if self.relabel.mode not in ("last", "mean"):
+            raise ConfigError("unknown relabel mode", file=file, field="relabel.mode", found=self.relabel.mode,
+                              expected="'last' or 'mean'")
+        check_method(self.relabel.normalize, field="relabel.normalize")
+        if self.dataset.flatten not in ("none", "d4rl-qlearning", "d4rl-qlearning-antmaze"):
+            raise ConfigError("unknown flattening", file=file, field="dataset.flatten", found=self.dataset.flatten,
+                              expected="'none', 'd4rl-qlearning' or 'd4rl-qlearning-antmaze'")
+        if not self.dataset.path and self.dataset.collect is None:
+            raise ConfigError("no dataset: give a path or a collect table", file=file, field="dataset",
+                              expected="dataset.path = '...' or [dataset.collect]")
+        return self
+
+    def resolve_path(self, p: str) -> Path:
+        path = Path(os.path.expanduser(p))
+        return path if path.is_absolute() or not self.base_dir else Path(self.base_dir) / path
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = ()) -> PipelineConfig:
+    """Read a TOML config into a validated PipelineConfig; unknown keys raise ConfigError naming them.
+
+    `overrides` are "key.path=value" strings (TOML values, e.g. "iql.steps=2000", "seeds=[0]") applied
+    on top, as `ptrl pipeline CONFIG --set ...` does (`ptrl.configfile`).
+    """
+    path = Path(path)
+    data = apply_overrides(read_toml(path), overrides, path)
+    config = config_from_dict(data, file=path)
+    config.base_dir = str(path.resolve().parent)
+    return config.validate(file=path)
+
+
+def config_from_dict(data: Mapping[str, Any], file: str | Path | None = None) -> PipelineConfig:
+    """Build a PipelineConfig from nested dicts (a parsed TOML file), strictly: no unknown keys."""
+    relabel = data.get("relabel")
+    if isinstance(relabel, Mapping) and isinstance(relabel.get("normalize"), bool):  # the older boolean key
+        data = {**data, "relabel": {**relabel, "normalize": "official" if relabel["normalize"] else "none"}}
+    return build_dataclass(PipelineConfig, data, "", file, skip=("base_dir",))

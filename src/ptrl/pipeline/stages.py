@@ -1,0 +1,349 @@
+"""The pipeline's stages, each a thin adapter from the config to one library call.
+
+dataset (load or `ptrl.collect`) → queries (`sample_queries`) → teacher (`make_teacher(...).label`) →
+per (method, seed): reward (`train_reward_model`, held-out metrics) → relabel (`relabel` and
+`iql_rewards`) → iql (`train_iql`) → evaluate (`evaluate`). Each returns the JSON info its
+`done.json` keeps; `Stages.run` decides whether it runs at all (`ptrl.pipeline.cache`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ptrl.analysis.segments import score_segments
+from ptrl.checkpoint import load_reward_model
+from ptrl.collect import LocomotionCollectConfig, MazeCollectConfig, collect
+from ptrl.data.preferences import SKIP, PreferenceSet
+from ptrl.data.queries import QuerySet, sample_queries
+from ptrl.envs.registry import get_task
+from ptrl.errors import ConfigError, DataError
+from ptrl.layout import DatasetRef, RunLayout
+from ptrl.pipeline.cache import Stages
+from ptrl.pipeline.config import CollectSpec, IQLStageConfig, PipelineConfig, RelabelConfig
+from ptrl.relabel import relabel, window_from_checkpoint
+from ptrl.relabel.normalize import iql_rewards
+from ptrl.rl.evaluate import evaluate
+from ptrl.rl.iql import IQLConfig, load_policy, train_iql
+from ptrl.teachers import make_teacher
+from ptrl.training import train_reward_model
+from ptrl.training.config import TrainConfig
+from ptrl.training.loss import preference_metrics
+from ptrl.training.presets import get_preset
+
+
+def dataset_stage(config: PipelineConfig, stages: Stages) -> tuple[DatasetRef, dict[str, Any]]:
+    """Find (or collect) the dataset and record its fingerprint."""
+    cfg = config.dataset
+    path = config.resolve_path(cfg.path) if cfg.path else None
+    if path is not None and path.exists():
+        st = path.stat()
+        inputs = {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                  "flatten": cfg.flatten}
+
+        def load(folder: Path, resume: bool) -> dict[str, Any]:
+            ds = DatasetRef(str(path.resolve()), cfg.flatten, "").load()
+            return {"path": str(path.resolve()), "fingerprint": ds.fingerprint, "summary": _summary(ds)}
+
+        done = stages.run("dataset", inputs, load)
+    elif cfg.collect is not None:
+        spec = dataclasses.asdict(cfg.collect)
+
+        def make(folder: Path, resume: bool) -> dict[str, Any]:
+            out = _collect(cfg.collect, folder)
+            ds = DatasetRef(str(out), cfg.flatten, "").load()
+            return {"path": str(out), "fingerprint": ds.fingerprint, "summary": _summary(ds),
+                    "collected": spec, "missing_path": str(path) if path is not None else None}
+
+        done = stages.run("dataset", {"collect": spec, "flatten": cfg.flatten}, make)
+    else:
+        raise ConfigError("the dataset file does not exist and no [dataset.collect] fallback is given",
+                          field="dataset.path", found=str(path), expected="an existing file or a collect table")
+    info = done["info"]
+    return DatasetRef(info["path"], cfg.flatten, info["fingerprint"]), info["summary"]
+
+
+def _summary(ds: Any) -> dict[str, Any]:
+    s = ds.summary()
+    s.pop("metadata", None)
+    return s
+
+
+def _collect(spec: CollectSpec, folder: Path) -> Path:
+    """Make the dataset with `ptrl.collect` (SAC for locomotion, the planner for mazes) into `folder`."""
+    cls = LocomotionCollectConfig if get_task(spec.task).domain == "locomotion" else MazeCollectConfig
+    try:
+        cfg = cls(task=spec.task, kind=spec.kind, steps=spec.steps, seed=spec.seed, **spec.options)
+    except TypeError as exc:
+        raise ConfigError(f"unknown collect option ({exc})", field="dataset.collect.options",
+                          found=sorted(spec.options)) from None
+    out = folder / f"{spec.task}-{spec.kind}-{spec.steps}.hdf5"
+    collect(cfg, out, work_dir=folder / "work")
+    return out
+
+
+def queries_stage(config: PipelineConfig, stages: Stages, ref: DatasetRef,
+                   dataset: Callable[[], Any]) -> dict[str, Any]:
+    """Training and held-out queries, one set for all seeds (the paper labels one set once)."""
+    q = config.queries
+    inputs = {"dataset": ref.fingerprint, **dataclasses.asdict(q), "preferences": _prefs_input(config)}
+
+    def run(folder: Path, resume: bool) -> dict[str, Any]:
+        ds = dataset()
+        if config.teacher.preferences:
+            prefs = _load_preferences(config, ds)
+            train, heldout = _split_preferences(prefs, q.heldout, q.seed)
+            QuerySet(train.starts_0, train.starts_1, train.segment_length, ds.fingerprint,
+                     {"from": str(prefs_path(config))}).save(folder / "train.npz")
+            QuerySet(heldout.starts_0, heldout.starts_1, heldout.segment_length, ds.fingerprint,
+                     {"from": str(prefs_path(config))}).save(folder / "heldout.npz")
+            return {"train": len(train), "heldout": len(heldout), "segment_length": train.segment_length}
+        rng = np.random.default_rng(q.seed)
+        train = sample_queries(ds, q.num_queries, q.segment_length, rng=rng)
+        train.save(folder / "train.npz")
+        if q.heldout:
+            sample_queries(ds, q.heldout, q.segment_length, rng=rng).save(folder / "heldout.npz")
+        return {"train": q.num_queries, "heldout": q.heldout, "segment_length": q.segment_length}
+
+    return stages.run("queries", inputs, run)
+
+
+def prefs_path(config: PipelineConfig) -> Path:
+    return config.resolve_path(config.teacher.preferences)
+
+
+def _prefs_input(config: PipelineConfig) -> dict[str, Any] | None:
+    if not config.teacher.preferences:
+        return None
+    p = prefs_path(config)
+    st = p.stat() if p.exists() else None
+    return {"path": str(p), "size": st.st_size if st else None, "mtime_ns": st.st_mtime_ns if st else None}
+
+
+def _load_preferences(config: PipelineConfig, ds: Any) -> Any:
+
+    return PreferenceSet.load(prefs_path(config), dataset=ds)
+
+
+def _split_preferences(prefs: Any, heldout: int, seed: int) -> tuple[Any, Any]:
+    """A seeded random split of a given PreferenceSet into training and held-out queries."""
+    m = len(prefs.labels)
+    if heldout >= m:
+        raise DataError("fewer labelled queries than queries.heldout asks to hold out", field="queries.heldout",
+                        found=f"{m} labelled, heldout = {heldout}", expected=f"heldout < {m}")
+    order = np.random.default_rng(seed).permutation(m)
+    return prefs.subset(np.sort(order[heldout:])), prefs.subset(np.sort(order[:heldout]))
+
+
+def teacher_stage(config: PipelineConfig, stages: Stages, queries_done: Mapping[str, Any],
+                   dataset: Callable[[], Any]) -> dict[str, Any]:
+    """Label the training and held-out queries (or take the labels of a given PreferenceSet)."""
+    t = config.teacher
+    inputs = {"queries": queries_done["key"], **dataclasses.asdict(t), "preferences": _prefs_input(config)}
+    layout = RunLayout(stages.run_dir)
+
+    def run(folder: Path, resume: bool) -> dict[str, Any]:
+        ds = dataset()
+        if t.preferences:
+            train, heldout = _split_preferences(_load_preferences(config, ds), config.queries.heldout,
+                                                config.queries.seed)
+            teacher_spec = train.teacher
+        else:
+            teacher = make_teacher(t.spec)
+            teacher_spec = teacher.spec
+            rng = np.random.default_rng(t.seed)
+            train = teacher.label(ds, QuerySet.load(layout.queries("train"), dataset=ds), rng)
+            heldout = None
+            if layout.queries("heldout").exists():
+                heldout = teacher.label(ds, QuerySet.load(layout.queries("heldout"), dataset=ds), rng)
+        train.save(folder / "train.npz")
+        info = {"teacher": teacher_spec, "train": _label_counts(train.labels)}
+        if heldout is not None:
+            heldout.save(folder / "heldout.npz")
+            info["heldout"] = _label_counts(heldout.labels)
+        return info
+
+    return stages.run("teacher", inputs, run)
+
+
+def _label_counts(labels: np.ndarray) -> dict[str, int]:
+
+    y = np.asarray(labels)
+    return {"first": int((y == 0).sum()), "second": int((y == 1).sum()), "equal": int((y == 0.5).sum()),
+            "skipped": int((y == SKIP).sum())}
+
+
+def reward_overrides(config: PipelineConfig, method: str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """[reward.<method>] may hold two tables: `model` (architecture) and `train` (TrainConfig fields)."""
+    table = dict(getattr(config.reward, method))
+    unknown = [k for k in table if k not in ("model", "train")]
+    if unknown:
+        raise ConfigError("unknown key", field=f"reward.{method}.{unknown[0]}", found=repr(unknown[0]),
+                          expected="'model' or 'train' (tables of overrides)")
+    for k in ("model", "train"):
+        if not isinstance(table.get(k, {}), Mapping):
+            raise ConfigError("wrong type", field=f"reward.{method}.{k}", found=repr(table[k]), expected="a table")
+    return dict(table.get("model", {})), dict(table.get("train", {}))
+
+
+def reward_stage(config: PipelineConfig, stages: Stages, method: str, seed: int, teacher_key: str,
+                  dataset: Callable[[], Any], progress: bool = False) -> dict[str, Any]:
+    """Train one reward model (PT / MR / NMR) on the teacher's labels; score the held-out queries."""
+    model_over, train_over = reward_overrides(config, method)
+    inputs = {"teacher": teacher_key, "method": method, "seed": seed, "preset": config.reward.preset,
+              "model": model_over, "train": train_over}
+    layout = RunLayout(stages.run_dir)
+
+    def run(folder: Path, resume: bool) -> dict[str, Any]:
+        ds = dataset()
+        prefs = PreferenceSet.load(layout.labels("train"), dataset=ds)
+        model, train_config = _build_reward_model(config.reward.preset, method, ds, seed, model_over, train_over)
+        if "progress" not in train_over:  # not part of the key: it changes nothing the stage produces
+            train_config = train_config.replace(progress=progress)
+        result = _train(model, prefs, ds, train_config, folder / "train", seed, resume)
+        info: dict[str, Any] = {"checkpoint": str(Path(result.best_checkpoint).relative_to(stages.run_dir)),
+                                "metrics_csv": str((folder / "train" / "metrics.csv").relative_to(stages.run_dir)),
+                                "best_epoch": result.best_epoch, "steps": result.steps, "epochs": result.epochs,
+                                "train_seconds": round(result.wall_time_s, 2),
+                                "best_metrics": _plain(result.best_metrics),
+                                "final_metrics": _plain(result.final_metrics)}
+        if layout.labels("heldout").exists():
+            held = PreferenceSet.load(layout.labels("heldout"), dataset=ds)
+            best = load_reward_model(result.best_checkpoint)
+            clip = train_config.clip_actions
+            s0 = score_segments(best, ds, held.starts_0, held.segment_length, clip_actions=clip).score
+            s1 = score_segments(best, ds, held.starts_1, held.segment_length, clip_actions=clip).score
+            np.savez(layout.heldout_scores(method, seed), score_0=s0, score_1=s1, labels=held.labels)
+            m = preference_metrics(s0, s1, held.labels)
+            info.update(heldout_accuracy=m["accuracy"], heldout_loss=m["loss"], heldout_ece=m["ece"],
+                        heldout_n=m["n_nontie"], heldout_tie_share=m["tie_share"],
+                        heldout_loss_nontie=m["loss_nontie"])
+        return info
+
+    return stages.run(layout.stage_name("reward", method, seed), inputs, run)
+
+
+def _plain(d: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in d.items() if isinstance(v, (int, float, str, bool, type(None)))}
+
+
+def _build_reward_model(preset_name: str, method: str, ds: Any, seed: int, model_over: dict[str, Any],
+                        train_over: dict[str, Any]) -> tuple[Any, Any]:
+    """The preset's freshly initialised model (init drawn from `seed`) and TrainConfig, with overrides."""
+    try:
+        preset = get_preset(method, preset_name)
+    except ConfigError as exc:
+        raise ConfigError(str(exc), field="reward.preset") from None
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(train_over) - names)
+    if unknown:
+        raise ConfigError("unknown key", field=f"reward.{method}.train.{unknown[0]}", found=repr(unknown[0]),
+                          expected=f"a TrainConfig field: {sorted(names)}")
+    train_config = preset.train.replace(**train_over)
+    generator = torch.Generator().manual_seed(int(seed))
+    try:
+        model = preset.build(ds.observation_dim, ds.action_dim, generator=generator, **model_over)
+    except TypeError as exc:
+        raise ConfigError(f"bad model override ({exc})", field=f"reward.{method}.model",
+                          found=sorted(model_over)) from None
+    return model, train_config
+
+
+def _train(model: Any, prefs: Any, ds: Any, train_config: Any, out_dir: Path, seed: int, resume: bool) -> Any:
+    return train_reward_model(model, prefs, ds, train_config, out_dir, seed=seed, resume=resume)
+
+
+def relabel_stage(config: PipelineConfig, stages: Stages, method: str, seed: int, ref: DatasetRef,
+                   reward_done: Mapping[str, Any] | None, task: Any, dataset: Callable[[], Any]) -> dict[str, Any]:
+    """Rewards IQL trains on: the model's relabelled r̂ (normalised per domain), or the task reward."""
+    r = config.relabel
+    inputs: dict[str, Any] = {"dataset": ref.fingerprint, "method": method, "domain": task.domain,
+                              "max_episode_steps": task.max_episode_steps}
+    if reward_done is not None:
+        inputs.update(reward=reward_done["key"], **dataclasses.asdict(r))
+
+    def run(folder: Path, resume: bool) -> dict[str, Any]:
+        ds = dataset()
+        t0 = time.perf_counter()
+        if reward_done is None:
+            rewards, how = iql_rewards(ds, task.domain, task.max_episode_steps)
+        else:
+            ckpt = stages.run_dir / reward_done["info"]["checkpoint"]
+            r_hat = _relabel(load_reward_model(ckpt), ds, r, ckpt, config.queries.segment_length,
+                             RunLayout(stages.run_dir).cache)
+            rewards, _ = iql_rewards(ds, task.domain, task.max_episode_steps, relabelled=r_hat, method=r.normalize,
+                                     field="relabel.normalize")
+            how = f"relabelled ({r.mode}{', diff' if r.diff else ''}), normalised: {r.normalize}"
+        seconds = time.perf_counter() - t0
+        rewards = np.asarray(rewards, dtype=np.float32)
+        np.save(folder / "rewards.npy", rewards)
+        corr = float(np.corrcoef(rewards, ds.rewards)[0, 1]) if rewards.std() > 0 and ds.rewards.std() > 0 else None
+        return {"rewards": "rewards.npy", "how": how, "seconds": round(seconds, 2),
+                "transitions_per_s": round(len(ds) / max(seconds, 1e-9), 1),
+                "mean": float(rewards.mean()), "std": float(rewards.std()), "min": float(rewards.min()),
+                "max": float(rewards.max()), "corr_with_task_reward": corr}
+
+    return stages.run(RunLayout(stages.run_dir).stage_name("relabel", method, seed), inputs, run)
+
+
+def _relabel(model: Any, ds: Any, r: RelabelConfig, checkpoint: Path, segment_length: int,
+             cache_dir: Path) -> np.ndarray:
+    """r̂ per transition; the window defaults to the model's training segment length (paper §4)."""
+    window = r.window or window_from_checkpoint(checkpoint) or segment_length
+    return relabel(model, ds, window, mode=r.mode, diff=r.diff, cache_dir=cache_dir)
+
+
+def iql_stage(config: PipelineConfig, stages: Stages, method: str, seed: int, relabel_done: Mapping[str, Any],
+               task: Any, dataset: Callable[[], Any], progress: bool = False) -> dict[str, Any]:
+    """Train IQL on the dataset with the relabelled rewards; keeps the evaluation curve."""
+    c = config.iql
+    inputs = {"relabel": relabel_done["key"], "seed": seed, "task": task.name, **dataclasses.asdict(c)}
+    layout = RunLayout(stages.run_dir)
+
+    def run(folder: Path, resume: bool) -> dict[str, Any]:
+        ds = dataset().with_rewards(np.load(layout.rewards(method, seed)))
+        return _train_iql(ds, task, c, seed, folder, resume, progress)
+
+    return stages.run(layout.stage_name("iql", method, seed), inputs, run)
+
+
+def _train_iql(ds: Any, task: Any, c: IQLStageConfig, seed: int, folder: Path, resume: bool,
+               progress: bool) -> dict[str, Any]:
+    try:
+        iql_config = IQLConfig.for_domain(task.domain, **{**c.overrides, "max_steps": c.steps})
+    except TypeError as exc:
+        raise ConfigError(f"unknown IQL option ({exc})", field="iql.overrides", found=sorted(c.overrides),
+                          expected="IQLConfig fields") from None
+    evaluate_during = c.eval_episodes > 0
+    result = train_iql(ds, iql_config, task=task if evaluate_during else None, out_dir=folder, seed=seed,
+                       eval_every=c.eval_interval if evaluate_during else None, eval_episodes=c.eval_episodes,
+                       resume=resume, progress=progress)
+    final = result.final or {}
+    return {"policy": ".", "curve": "eval.csv", "steps": result.steps, "resumed_from": result.resumed_from,
+            "evaluations": len(result.evaluations),
+            "last_eval_normalized": final.get("normalized_mean"), "last_eval_return": final.get("return_mean")}
+
+
+def evaluate_stage(config: PipelineConfig, stages: Stages, method: str, seed: int, iql_done: Mapping[str, Any],
+                    task: Any) -> dict[str, Any]:
+    """The final score: N deterministic episodes of the trained policy in the real environment."""
+    e = config.evaluate
+    inputs = {"iql": iql_done["key"], **dataclasses.asdict(e), "seed_used": e.seed + seed}
+    layout = RunLayout(stages.run_dir)
+
+    def run(folder: Path, resume: bool) -> dict[str, Any]:
+        return _evaluate(layout.stage("iql", method, seed), task, e.episodes, e.seed + seed, folder)
+
+    return stages.run(layout.stage_name("evaluate", method, seed), inputs, run)
+
+
+def _evaluate(iql_dir: Path, task: Any, episodes: int, seed: int, folder: Path) -> dict[str, Any]:
+    policy, _ = load_policy(iql_dir)
+    res = evaluate(policy, task, episodes=episodes, seed=seed)
+    return {k: (list(map(float, v)) if isinstance(v, (list, tuple, np.ndarray)) else v) for k, v in res.items()
+            if isinstance(v, (int, float, str, bool, type(None), list, tuple, np.ndarray))}
