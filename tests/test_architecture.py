@@ -4,7 +4,7 @@
    so no cycles between packages).
 2. No import cycles between modules, function-level imports included.
 3. No private name (`_x`) imported from another package.
-4. Modules stay small (≤ 500 lines) unless listed below with the reason.
+4. Modules stay small (≤ 500 lines) and functions short (≤ 80 lines) unless listed below with the reason.
 """
 from __future__ import annotations
 
@@ -37,6 +37,17 @@ LONG_MODULES = {
     "ptrl.analysis.report": "one HTML page, one function per section",
 }
 MAX_LINES = 500
+
+#: Functions allowed over the length limit, and why.
+LONG_FUNCTIONS = {
+    ("ptrl.rl.iql", "train_iql"): "the whole offline loop in one place (CORL style): resume, sample, update, evaluate",
+    ("ptrl.rl.sac", "train_sac"): "the whole online loop in one place (CORL style), like train_iql",
+    ("ptrl.cli.serve", "register"): "the `ptrl serve` sub-commands, each a few lines, registered together",
+    ("ptrl.collect.maze", "collect_maze"): "one planner-driven collection loop with its checkpointing",
+    ("ptrl.analysis.pebble_report", "write_report"): "one markdown page written top to bottom",
+    ("ptrl.collect.locomotion", "rollouts"): "vectorised rollouts with resumable chunks, one loop",
+}
+MAX_FUNCTION_LINES = 80
 
 
 def _modules() -> dict[str, Path]:
@@ -175,6 +186,18 @@ def test_modules_stay_small(module):
     if module in LONG_MODULES:
         return
     assert lines <= MAX_LINES, f"{module} has {lines} lines (> {MAX_LINES}): split it by job, or list it with a reason"
+
+
+def test_functions_stay_short():
+    long = []
+    for m, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES and (m, node.name) not in LONG_FUNCTIONS:
+                    long.append(f"{path.relative_to(SRC)}:{node.lineno}: {node.name} has {n} lines")
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them, or list them with a reason):\n" + \
+        "\n".join(long)
 
 
 def test_the_parser_sees_imports_of_every_kind():

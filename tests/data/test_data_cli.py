@@ -44,11 +44,12 @@ def test_pipeline_on_tiny_data(app, tiny_npz, tmp_path):
     path, ds = tiny_npz
     out = _ok(app, ["data", "info", path])
     assert "transitions: 130" in out and "episodes: 4" in out and ds.fingerprint in out
-    out = _ok(app, ["queries", "sample", path, "--num", 20, "--length", 10, "--seed", 3, "--out", tmp_path / "q.npz"])
-    assert "20 queries, H=10" in out
+    out = _ok(app, ["queries", "sample", "-d", path, "--num-queries", 20, "--segment-length", 10, "--seed", 3,
+                    "-o", tmp_path / "q.npz"])
+    assert "20 queries, H=10" in out and "deprecated" not in out
     q = QuerySet.load(tmp_path / "q.npz", dataset=ds)
     assert q.metadata["seed"] == 3
-    out = _ok(app, ["label", "scripted", path, tmp_path / "q.npz", "--teacher", "equal:eps=0.05", "--out",
+    out = _ok(app, ["label", "scripted", tmp_path / "q.npz", "--dataset", path, "--teacher", "equal:eps=0.05", "--out",
                     tmp_path / "p.npz"])
     assert "20 labels by bpref:eps_equal=0.05" in out
     p = PreferenceSet.load(tmp_path / "p.npz", dataset=ds)
@@ -57,7 +58,7 @@ def test_pipeline_on_tiny_data(app, tiny_npz, tmp_path):
     assert "dataset_check: ok" in out and "teacher: bpref:eps_equal=0.05" in out
     _ok(app, ["prefs", "convert", tmp_path / "p.npz", tmp_path / "pt", "--from", "ptrl", "--to", "official-pt"])
     _ok(app, ["prefs", "convert", tmp_path / "pt", tmp_path / "back.npz", "--from", "official-pt", "--to", "ptrl",
-              "--length", 10, "--dataset", path])
+              "--segment-length", 10, "-d", path])
     back = PreferenceSet.load(tmp_path / "back.npz", dataset=ds)
     np.testing.assert_array_equal(back.labels, p.labels)
     _ok(app, ["prefs", "convert", tmp_path / "back.npz", tmp_path / "f.npz", "--from", "ptrl", "--to", "ipl",
@@ -66,6 +67,23 @@ def test_pipeline_on_tiny_data(app, tiny_npz, tmp_path):
               "--dataset", path])
     _ok(app, ["data", "convert", path, tmp_path / "copy.npz"])
     assert load_npz(tmp_path / "copy.npz").fingerprint == ds.fingerprint
+
+
+def test_old_spellings_still_work_with_a_deprecation_note(app, tiny_npz, tmp_path):
+    path, ds = tiny_npz
+    res = CliRunner().invoke(app, ["queries", "sample", str(path), "--num", "7", "--length", "10",
+                                                   "--out", str(tmp_path / "q.npz")])
+    assert res.exit_code == 0, res.output
+    assert "7 queries, H=10" in res.stdout
+    for old, new in (("a positional DATASET", "--dataset/-d"), ("--num", "--num-queries"),
+                     ("--length", "--segment-length")):
+        assert f"note: {old} is deprecated and will be removed in the next release; use {new}" in res.stderr
+    res = CliRunner().invoke(app, ["label", "scripted", str(path), str(tmp_path / "q.npz"),
+                                                   "--out", str(tmp_path / "p.npz")])
+    assert res.exit_code == 0 and "a positional DATASET is deprecated" in res.stderr
+    assert len(PreferenceSet.load(tmp_path / "p.npz", dataset=ds)) == 7
+    res = runner.invoke(app, ["queries", "sample", "--out", str(tmp_path / "x.npz")])
+    assert res.exit_code != 0 and "missing --dataset/-d" in res.output
 
 
 def test_cli_errors_are_ptrl_errors(app, tiny_npz, tmp_path):
@@ -84,8 +102,8 @@ def test_cli_on_real_dataset(app, datasets_dir, tmp_path):
     d = datasets_dir / "hopper-v5-sac-medium-replay.hdf5"
     out = _ok(app, ["data", "info", d])
     assert "transitions: 69927" in out and "episodes: 511" in out
-    _ok(app, ["queries", "sample", d, "--num", 100, "--length", 100, "--seed", 0, "--out", tmp_path / "q.npz"])
-    out = _ok(app, ["label", "scripted", d, tmp_path / "q.npz", "--teacher", "oracle", "--out", tmp_path / "p.npz"])
+    _ok(app, ["queries", "sample", "-d", d, "--num-queries", 100, "--seed", 0, "-o", tmp_path / "q.npz"])
+    out = _ok(app, ["label", "scripted", tmp_path / "q.npz", "-d", d, "--teacher", "oracle", "-o", tmp_path / "p.npz"])
     assert "100 labels by oracle" in out and "equal (y=0.5) 0" in out
     out = _ok(app, ["prefs", "info", tmp_path / "p.npz", "--dataset", d])
     assert "agreement_with_true_return: 1" in out

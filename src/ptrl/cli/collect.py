@@ -22,7 +22,7 @@ def collect_cmd(
     kind: Annotated[str, typer.Option(help=KIND_HELP)] = "medium-replay",
     steps: Annotated[int, typer.Option(help="Rows of a rollout dataset; for medium-replay the cap on SAC env steps "
                                             "(it stops earlier at the 1/3-expert cut); for full-replay the SAC run length.")] = 1_000_000,
-    out: Annotated[Path, typer.Option(help="Output file: .hdf5 (D4RL layout, infos/qpos etc.) or .npz (ptrl).")] = Path("dataset.hdf5"),
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output file: .hdf5 (D4RL layout, infos/qpos etc.) or .npz (ptrl).")] = Path("dataset.hdf5"),
     seed: Annotated[int, typer.Option(help="Seed of SAC, the environments and the controller noise.")] = 0,
     work_dir: Annotated[Optional[Path], typer.Option(help="Checkpoints and trained policies (default: <out>.work/). "
                                                           "Re-running the same command resumes from here.")] = None,

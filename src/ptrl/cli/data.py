@@ -12,6 +12,8 @@ from typing import Any, Optional
 import numpy as np
 import typer
 
+from ptrl.cli import options as opt
+
 FLATTEN_HELP = ("Row layout for .hdf5 files: 'none' (every row, file order), 'd4rl-qlearning' (drop timeouts "
                 "and the last row, as d4rl.qlearning_dataset; the official PT labels index these rows) or "
                 "'d4rl-qlearning-antmaze' (the official AntMaze variant).")
@@ -95,20 +97,28 @@ def data_convert(
 # ---------------------------------------------------------------------- ptrl queries
 @queries_app.command("sample")
 def queries_sample(
-    dataset: Path = typer.Argument(..., help="Dataset the segments are drawn from."),
-    num: int = typer.Option(500, "--num", help="Number of query pairs M (the paper: 500 MuJoCo, 1000 AntMaze)."),
-    length: int = typer.Option(100, "--length", help="Segment length H (the paper: 100)."),
+    dataset: Optional[Path] = opt.dataset("Dataset the segments are drawn from.", None),
+    num_queries: int = opt.num_queries("Number of query pairs M (the paper: 500 MuJoCo, 1000 AntMaze)."),
+    segment_length: int = opt.segment_length(),
     seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same queries."),
-    out: Path = typer.Option(..., "--out", help="Output query file (.npz)."),
+    out: Path = opt.out("Output query file (.npz)."),
     flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
     include_last_episode: bool = typer.Option(False, "--include-last-episode", help="Also draw from the last episode (the official code never does)."),
     allow_exact_length: bool = typer.Option(False, "--allow-exact-length", help="Also use episodes of length exactly H (official: only > H)."),
+    dataset_arg: Optional[Path] = typer.Argument(None, hidden=True, metavar="DATASET"),
+    num: Optional[int] = opt.old("--num"),
+    length: Optional[int] = opt.old("--length"),
 ) -> None:
     """Sample M segment pairs: episode uniform, offset uniform, each segment independently (official semantics)."""
     from ptrl.data import sample_queries
 
+    dataset = opt.prefer(dataset, dataset_arg, "a positional DATASET", "--dataset/-d")
+    if dataset is None:
+        raise typer.BadParameter("missing --dataset/-d")
+    num_queries = opt.prefer(num_queries, num, "--num", "--num-queries")
+    length = opt.prefer(segment_length, length, "--length", "--segment-length")
     ds = _load(dataset, flatten)
-    q = sample_queries(ds, num, length, rng=np.random.default_rng(seed), include_last_episode=include_last_episode,
+    q = sample_queries(ds, num_queries, length, rng=np.random.default_rng(seed), include_last_episode=include_last_episode,
                        allow_exact_length=allow_exact_length)
     q.metadata["seed"] = seed
     q.save(out)
@@ -120,15 +130,15 @@ def queries_sample(
 # ---------------------------------------------------------------------- ptrl label
 @label_app.command("scripted")
 def label_scripted(
-    dataset: Path = typer.Argument(..., help="Dataset the queries were sampled from."),
-    queries: Path = typer.Argument(..., help="Query file from `ptrl queries sample`."),
+    paths: list[Path] = typer.Argument(..., metavar="QUERIES", help="Query file from `ptrl queries sample`."),
+    dataset: Optional[Path] = opt.dataset("Dataset the queries were sampled from.", None),
     teacher: str = typer.Option("oracle", "--teacher", help=(
         "Teacher spec: oracle | oracle:ties=equal | oracle:domain=antmaze | stochastic:beta=B | myopic:gamma=G | "
         "mistake:eps=E | skip:eps=E | equal:eps=E | bpref:beta=..,gamma=..,eps_mistake=..,eps_skip=..,eps_equal=.. | "
         "hopper-human | walker2d-human | antmaze-human | pointmaze-human (ties: :tie_frac=F relative to the spread of "
         "the scores, the calibrated default for hopper/walker2d; :ties=absolute or :tie_margin=M a fixed margin). "
         "See docs/data.md.")),
-    out: Path = typer.Option(..., "--out", help="Output preference file (.npz, ptrl schema v1)."),
+    out: Path = opt.out("Output preference file (.npz, ptrl schema v1)."),
     seed: int = typer.Option(0, "--seed", help="Seed for random teachers (stochastic, mistake)."),
     flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
 ) -> None:
@@ -136,6 +146,13 @@ def label_scripted(
     from ptrl.data import QuerySet
     from ptrl.teachers import make_teacher
 
+    if len(paths) == 2:  # the older spelling: DATASET QUERIES
+        dataset = opt.prefer(dataset, paths[0], "a positional DATASET", "--dataset/-d")
+    elif len(paths) != 1:
+        raise typer.BadParameter("give one QUERIES file (and --dataset/-d)")
+    queries = paths[-1]
+    if dataset is None:
+        raise typer.BadParameter("missing --dataset/-d")
     ds = _load(dataset, flatten)
     q = QuerySet.load(queries, dataset=ds)
     t = make_teacher(teacher)
@@ -149,7 +166,7 @@ def label_scripted(
 @prefs_app.command("info")
 def prefs_info(
     path: Path = typer.Argument(..., help="Preference file (.npz, ptrl schema v1)."),
-    dataset: Optional[Path] = typer.Option(None, "--dataset", help="Also check it against this dataset."),
+    dataset: Optional[Path] = opt.dataset("Also check it against this dataset.", None),
     flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
     as_json: bool = typer.Option(False, "--json", help="Print as JSON."),
 ) -> None:
@@ -175,11 +192,12 @@ def prefs_convert(
     dst: Path = typer.Argument(..., help="Output: a file (ptrl, ipl) or folder (official-pt, uni-rlhf)."),
     from_format: str = typer.Option(..., "--from", help=FORMATS_HELP),
     to_format: str = typer.Option(..., "--to", help=FORMATS_HELP),
-    dataset: Optional[Path] = typer.Option(None, "--dataset", help=(
+    dataset: Optional[Path] = opt.dataset(
         "Dataset the labels index (needed for ipl; checks bounds and records the fingerprint otherwise). For the "
-        "official/Uni-RLHF labels use the d4rl-qlearning flattening.")),
+        "official/Uni-RLHF labels use the d4rl-qlearning flattening.", None),
     flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
-    length: Optional[int] = typer.Option(None, "--length", help="Segment length H when the input does not say it."),
+    segment_length: Optional[int] = opt.segment_length("Segment length H when the input does not say it.", None),
+    length: Optional[int] = opt.old("--length"),
     drop_skipped: bool = typer.Option(False, "--drop-skipped", help="Drop skipped queries (official-pt/uni-rlhf cannot store them)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace label files already in an output folder."),
 ) -> None:
@@ -187,6 +205,7 @@ def prefs_convert(
     from ptrl.data.formats import convert_preferences
 
     ds = _load(dataset, flatten) if dataset is not None else None
+    length = opt.prefer(segment_length, length, "--length", "--segment-length")
     prefs = convert_preferences(src, dst, from_format, to_format, dataset=ds, segment_length=length,
                                 skipped="drop" if drop_skipped else "error", overwrite=overwrite)
     counts = ", ".join(f"{k} {v}" for k, v in prefs.counts().items())

@@ -6,11 +6,14 @@ from typing import Annotated, Optional
 
 import typer
 
+from ptrl.cli import options as opt
+
 
 def register(app: typer.Typer) -> None:
     @app.command("pebble")
     def pebble(
-        run_dir: Annotated[Path, typer.Option("--run-dir", "--out", help="Run folder (created; an existing one is resumed from its checkpoint).")],
+        out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Run folder (created; an existing one is resumed from its checkpoint).")] = None,
+        run_dir: Annotated[Optional[Path], typer.Option("--run-dir", hidden=True)] = None,
         task: Annotated[str, typer.Option(help="ptrl task name (hopper for the backflip).")] = "hopper",
         teacher: Annotated[str, typer.Option(help="Scripted teacher spec (backflip, oracle, hopper-human, "
                                                   "stochastic:beta=1, ...) or 'human' for the labelling app.")] = "backflip",
@@ -44,10 +47,13 @@ def register(app: typer.Typer) -> None:
         """Train SAC with PEBBLE: entropy pre-training, then query → label → train PT → relabel the buffer.
 
         Example (the paper's backflip at a size this machine runs):
-            ptrl pebble --task hopper --teacher backflip --preset small --run-dir runs/backflip
+            ptrl pebble --task hopper --teacher backflip --preset small --out runs/backflip
         Humans instead of the script: --teacher human (the app starts on --port and prints login links;
-        training waits for each batch). Killed runs resume when started again with the same --run-dir.
+        training waits for each batch). Killed runs resume when started again with the same --out.
         """
+        run_dir = opt.prefer(out, run_dir, "--run-dir", "--out/-o")
+        if run_dir is None:
+            raise typer.BadParameter("missing --out/-o (the run folder)")
         from ptrl.analysis.pebble_report import write_report
         from ptrl.label.teacher import make_app_teacher
         from ptrl.rl.pebble import pebble_preset, run_pebble

@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Optional
 
 import typer
 
+from ptrl.cli import options as opt
 from ptrl.errors import ConfigError
 
 
@@ -15,7 +17,9 @@ def register(app: typer.Typer) -> None:
 
 def relabel_command(
     checkpoint: Path = typer.Argument(..., help="Reward-model checkpoint folder (written by `ptrl train-reward`)."),
-    dataset: Path = typer.Argument(..., help="Dataset to relabel: .npz (ptrl), .hdf5 (D4RL layout) or a Minari folder."),
+    dataset_arg: Optional[Path] = typer.Argument(None, hidden=True, metavar="DATASET"),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", "-d",
+                                           help="Dataset to relabel: .npz (ptrl), .hdf5 (D4RL layout) or a Minari folder."),
     out: Path = typer.Option(..., "--out", "-o", help="Where to write: a .npy file holds the rewards alone "
                                                       "(N,) in dataset order; a .npz file holds the whole "
                                                       "dataset with its rewards replaced."),
@@ -39,7 +43,7 @@ def relabel_command(
 ) -> None:
     """Relabel a dataset with the exact sliding-window semantics of the official code, fast.
 
-    Example: ptrl relabel runs/pt/best hopper.hdf5 --task hopper --out hopper-pt.npz
+    Example: ptrl relabel runs/pt/best --dataset hopper.hdf5 --task hopper --out hopper-pt.npz
     """
     import numpy as np
 
@@ -50,6 +54,9 @@ def relabel_command(
     from ptrl.relabel import relabel, window_from_checkpoint
     from ptrl.relabel.normalize import DEFAULT_METHOD, check_method
 
+    dataset = opt.prefer(dataset, dataset_arg, "a positional DATASET", "--dataset/-d")
+    if dataset is None:
+        raise typer.BadParameter("missing --dataset/-d")
     if out.suffix.lower() not in (".npy", ".npz"):
         raise ConfigError("unsupported output type", field="--out", found=out.suffix or "(no suffix)",
                           expected=".npy (rewards) or .npz (dataset)")

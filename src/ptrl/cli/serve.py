@@ -22,8 +22,8 @@ def register(app: typer.Typer) -> None:
     @serve_app.callback()
     def run(
         ctx: typer.Context,
-        prefs_out: Annotated[Optional[Path], typer.Option(help="Where the PreferenceSet export is written.")] = None,
-        dataset: Annotated[Optional[Path], typer.Option(help="Dataset the queries index into (.hdf5 / .npz / Minari); needs qpos/qvel for video.")] = None,
+        prefs_out: Annotated[Optional[Path], typer.Option("--prefs-out", "--out", "-o", help="Where the PreferenceSet export is written.")] = None,
+        dataset: Annotated[Optional[Path], typer.Option("--dataset", "-d", help="Dataset the queries index into (.hdf5 / .npz / Minari); needs qpos/qvel for video.")] = None,
         queries: Annotated[Optional[Path], typer.Option(help="QuerySet file (from `ptrl queries`).")] = None,
         task: Annotated[str, typer.Option(help="ptrl task name (hopper, walker2d, antmaze-medium, ...): renderer and default instructions.")] = "hopper",
         db: Annotated[str, typer.Option(help=DB_HELP)] = DEFAULT_DB,

@@ -84,6 +84,27 @@ _EVAL_FIELDS = ("step", "stage", "return_mean", "criterion_mean", "criterion_max
                 "landed")
 
 
+@dataclasses.dataclass
+class _Parts:
+    """The objects one run works with (built once; the checkpoint restores their state)."""
+
+    cfg: PebbleConfig
+    run: Path
+    spec: Any            # the TaskSpec with this run's episode length
+    env: Any
+    agent: SAC
+    ensemble: RewardEnsemble
+    buffer: ReplayBuffer
+    rng: np.random.Generator
+    ent_stats: RunningStd
+    low: np.ndarray      # action bounds
+    high: np.ndarray
+    teacher: Any
+    criterion: Callable[[Mapping[str, np.ndarray]], float] | None  # what the report tracks per episode
+    extra: Callable[[Mapping[str, np.ndarray]], dict[str, Any]] | None  # the task's own episode statistics
+    say: Callable[[str], None]
+
+
 def run_pebble(cfg: PebbleConfig, run_dir: str | Path, *, teacher: Any = None, stop_after_stages: int | None = None,
                log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run (or resume) PEBBLE; everything is written under `run_dir` (see docs/pebble.md).
@@ -95,21 +116,67 @@ def run_pebble(cfg: PebbleConfig, run_dir: str | Path, *, teacher: Any = None, s
     Returns the result dict (also result.json) plus `buffer`, `agent` and `ensemble`.
     """
     torch.set_num_threads(1)
-    run = Path(run_dir)
+    p = _build(cfg, Path(run_dir), teacher, log or (lambda msg: None))
+    st = PebbleState.fresh(cfg)
+    ckpt = p.run / "checkpoint"
+    if (ckpt / "state.pt").exists():
+        st, p.buffer = _load_checkpoint(ckpt, p.agent, p.ensemble, p.rng, p.ent_stats)
+        p.say(f"resumed from {ckpt} at step {st.step} (stage {len(st.stages)}, {len(st.labels['y'])} labels)")
+    if st.done:
+        p.env.close()
+        return {**_result(cfg, st), "buffer": p.buffer, "agent": p.agent, "ensemble": p.ensemble}
+    bar = (tqdm(total=cfg.total_steps, initial=st.step, desc=f"PEBBLE {cfg.task}", unit="step", mininterval=2.0)
+           if cfg.progress else None)
+    t0 = time.perf_counter() - st.wall
+    pending = bool(st.stage_pending)  # killed while a stage was being labelled / trained: redo it first
+    while st.step < cfg.total_steps or pending:
+        if pending:
+            pending = False
+        else:
+            _run_episode(p, st, bar)
+        # ---------------------------------------------------------------- episode end
+        stage_due = (st.step >= st.next_feedback and len(st.labels["y"]) < cfg.max_feedback)
+        if stage_due:
+            st.wall = time.perf_counter() - t0
+            st.stage_pending = True
+            _save_checkpoint(ckpt, p.agent, p.ensemble, p.rng, p.ent_stats, p.buffer, st)  # before asking anyone
+            _stage(cfg, p.run, st, p.agent, p.ensemble, p.buffer, p.teacher, p.rng, p.low, p.high, p.say)
+            st.next_feedback += cfg.feedback_every
+            st.stage_pending = False
+        if (cfg.eval_every and st.step >= st.next_eval) or st.step >= cfg.total_steps:
+            _evaluate(cfg, p.run, st, p.agent, p.spec, p.criterion, p.extra)
+            while st.next_eval <= st.step and cfg.eval_every:
+                st.next_eval += cfg.eval_every
+        if stage_due or st.step - st.last_ckpt >= max(cfg.checkpoint_every, 1) or st.step >= cfg.total_steps:
+            st.wall = time.perf_counter() - t0
+            st.done = st.step >= cfg.total_steps
+            st.last_ckpt = st.step
+            _save_checkpoint(ckpt, p.agent, p.ensemble, p.rng, p.ent_stats, p.buffer, st)
+        if stop_after_stages is not None and len(st.stages) >= stop_after_stages:
+            break
+    if bar is not None:
+        bar.close()
+    p.env.close()
+    st.wall = time.perf_counter() - t0
+    result = _result(cfg, st)
+    if st.step >= cfg.total_steps:
+        p.agent.save_policy(p.run / "policy_final.pt")
+        write_json_atomic(p.run / "result.json", result)
+    return {**result, "buffer": p.buffer, "agent": p.agent, "ensemble": p.ensemble}
+
+
+def _build(cfg: PebbleConfig, run: Path, teacher: Any, say: Callable[[str], None]) -> _Parts:
+    """Environment, agent, reward ensemble, buffer and teacher of a fresh run (config checked first)."""
     run.mkdir(parents=True, exist_ok=True)
-    say = log or (lambda msg: None)
     if teacher is None and cfg.teacher == "human":
         raise ConfigError("human labels come through the labelling app: pass its teacher object", field="teacher",
                           found="'human' without teacher=...",
                           expected="run_pebble(cfg, run_dir, teacher=ptrl.label.teacher.make_app_teacher(run_dir, task))")
-    if teacher is None:
-        teacher = make_teacher(cfg.teacher)
+    teacher = teacher if teacher is not None else make_teacher(cfg.teacher)
     crit_spec = cfg.criterion or (None if cfg.teacher == "human" else cfg.teacher) or default_criterion(cfg.task)
     criterion = getattr(make_teacher(crit_spec), "criterion", None) if crit_spec else None
-    extra = task_statistics(cfg.task)
     spec = task_spec(cfg)
     _write_config(run, cfg)
-
     env = make_env(spec)
     obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
@@ -118,91 +185,39 @@ def run_pebble(cfg: PebbleConfig, run_dir: str | Path, *, teacher: Any = None, s
     agent = SAC(obs_dim, act_dim, sac_cfg, action_low=low, action_high=high, seed=cfg.seed)
     ensemble = RewardEnsemble(cfg.reward_model, cfg.model, obs_dim, act_dim, cfg.members, cfg.segment_length,
                               seed=cfg.seed, batch_size=cfg.reward_batch_size)
-    rng = np.random.default_rng(cfg.seed)
-    ent_stats = RunningStd()
     buffer = ReplayBuffer(obs_dim, act_dim, cfg.total_steps, nq=q0.size, nv=v0.size)
-    st = PebbleState.fresh(cfg)
-    ckpt = run / "checkpoint"
-    if (ckpt / "state.pt").exists():
-        st, buffer = _load_checkpoint(ckpt, agent, ensemble, rng, ent_stats)
-        say(f"resumed from {ckpt} at step {st.step} (stage {len(st.stages)}, {len(st.labels['y'])} labels)")
-    if st.done:
-        env.close()
-        return {**_result(cfg, st), "buffer": buffer, "agent": agent, "ensemble": ensemble}
+    return _Parts(cfg, run, spec, env, agent, ensemble, buffer, np.random.default_rng(cfg.seed), RunningStd(),
+                  low, high, teacher, criterion, task_statistics(cfg.task), say)
 
-    bar = None
-    if cfg.progress:
-        bar = tqdm(total=cfg.total_steps, initial=st.step, desc=f"PEBBLE {cfg.task}", unit="step", mininterval=2.0)
-    t0 = time.perf_counter() - st.wall
-    H = cfg.segment_length
 
-    def _run_episode() -> None:
-        """One environment episode: act, store, reward online, update."""
-        obs, _ = env.reset(seed=episode_seed(cfg.seed, st.episodes))
-        ep_start = buffer.size
-        while True:  # one episode
-            step = st.step
-            qpos, qvel = mujoco_state(env)
-            if step < cfg.seed_steps:
-                act = rng.uniform(low, high).astype(np.float32)
-            else:
-                act = agent.act(obs)
-            nxt, r, term, trunc, _ = env.step(act)
-            last = step + 1 >= cfg.total_steps
-            row = buffer.add(obs, act, 0.0, nxt, bool(term), bool(trunc or last), qpos=qpos, qvel=qvel, env_reward=float(r))
-            if ensemble.trained:
-                lo = max(ep_start, row - H + 1)
-                buffer.rewards[row] = ensemble.online_reward(buffer.observations[lo:row + 1], buffer.actions[lo:row + 1])
-            st.step = step + 1
-            if st.step > cfg.seed_steps and buffer.size >= sac_cfg.batch_size:
-                sac_update(agent, buffer, rng, ent_stats, cfg, intrinsic=not st.feedback_started)
-            if bar is not None:
-                bar.update(1)
-            if term or trunc or last:
-                break
-            obs = nxt
-        st.episodes += 1
-        _log_episode(run, st, buffer, ep_start, criterion, extra)
-        if bar is not None and st.episode_log:
-            e = st.episode_log[-1]
-            bar.set_postfix(stage=len(st.stages), crit=f"{e['criterion']:.2f}", rot=e.get("rotations", ""))
-
-    pending = bool(st.stage_pending)  # killed while a stage was being labelled / trained: redo it first
-    while st.step < cfg.total_steps or pending:
-        if pending:
-            pending = False
-        else:
-            _run_episode()
-        # ---------------------------------------------------------------- episode end
-        stage_due = (st.step >= st.next_feedback and len(st.labels["y"]) < cfg.max_feedback)
-        if stage_due:
-            st.wall = time.perf_counter() - t0
-            st.stage_pending = True
-            _save_checkpoint(ckpt, agent, ensemble, rng, ent_stats, buffer, st)  # before asking anyone
-            _stage(cfg, run, st, agent, ensemble, buffer, teacher, rng, low, high, say)
-            st.next_feedback += cfg.feedback_every
-            st.stage_pending = False
-        eval_due = cfg.eval_every and st.step >= st.next_eval
-        if eval_due or st.step >= cfg.total_steps:
-            _evaluate(cfg, run, st, agent, spec, criterion, extra)
-            while st.next_eval <= st.step and cfg.eval_every:
-                st.next_eval += cfg.eval_every
-        if stage_due or st.step - st.last_ckpt >= max(cfg.checkpoint_every, 1) or st.step >= cfg.total_steps:
-            st.wall = time.perf_counter() - t0
-            st.done = st.step >= cfg.total_steps
-            st.last_ckpt = st.step
-            _save_checkpoint(ckpt, agent, ensemble, rng, ent_stats, buffer, st)
-        if stop_after_stages is not None and len(st.stages) >= stop_after_stages:
+def _run_episode(p: _Parts, st: PebbleState, bar: Any) -> None:
+    """One environment episode: act, store, reward online (the window of up to H steps), update SAC."""
+    cfg, env, buffer, H = p.cfg, p.env, p.buffer, p.cfg.segment_length
+    obs, _ = env.reset(seed=episode_seed(cfg.seed, st.episodes))
+    ep_start = buffer.size
+    while True:
+        step = st.step
+        qpos, qvel = mujoco_state(env)
+        act = p.rng.uniform(p.low, p.high).astype(np.float32) if step < cfg.seed_steps else p.agent.act(obs)
+        nxt, r, term, trunc, _ = env.step(act)
+        last = step + 1 >= cfg.total_steps
+        row = buffer.add(obs, act, 0.0, nxt, bool(term), bool(trunc or last), qpos=qpos, qvel=qvel, env_reward=float(r))
+        if p.ensemble.trained:
+            lo = max(ep_start, row - H + 1)
+            buffer.rewards[row] = p.ensemble.online_reward(buffer.observations[lo:row + 1], buffer.actions[lo:row + 1])
+        st.step = step + 1
+        if st.step > cfg.seed_steps and buffer.size >= p.agent.config.batch_size:
+            sac_update(p.agent, buffer, p.rng, p.ent_stats, cfg, intrinsic=not st.feedback_started)
+        if bar is not None:
+            bar.update(1)
+        if term or trunc or last:
             break
-    if bar is not None:
-        bar.close()
-    env.close()
-    st.wall = time.perf_counter() - t0
-    result = _result(cfg, st)
-    if st.step >= cfg.total_steps:
-        agent.save_policy(run / "policy_final.pt")
-        write_json_atomic(run / "result.json", result)
-    return {**result, "buffer": buffer, "agent": agent, "ensemble": ensemble}
+        obs = nxt
+    st.episodes += 1
+    _log_episode(p.run, st, buffer, ep_start, p.criterion, p.extra)
+    if bar is not None and st.episode_log:
+        e = st.episode_log[-1]
+        bar.set_postfix(stage=len(st.stages), crit=f"{e['criterion']:.2f}", rot=e.get("rotations", ""))
 
 
 def sac_update(agent: SAC, buffer: ReplayBuffer, rng: np.random.Generator, ent_stats: RunningStd,
