@@ -408,11 +408,16 @@ def test_cli_runs_a_tiny_preset_and_writes_the_report(tmp_path):
     from ptrl.cli import app
 
     run = tmp_path / "run"
-    res = CliRunner().invoke(app, ["pebble", "--run-dir", str(run), "--preset", "tiny", "--teacher", "backflip",
+    res = CliRunner().invoke(app, ["pebble", "-o", str(run), "--preset", "tiny", "--teacher", "backflip",
                                    "--total-steps", "200", "--no-video"])
     assert res.exit_code == 0, res.output
-    assert "200 steps, 2 stages, 12 labels" in res.output
+    assert "200 steps, 2 stages, 12 labels" in res.output and "deprecated" not in res.output
     report = (run / "report.md").read_text()
     assert "PEBBLE run: hopper, teacher backflip" in report and "## Stages" in report
+    (run / "report.md").unlink()
+    res = CliRunner().invoke(app, ["report", str(run), "--no-video"])  # the same command as for pipeline runs
+    assert res.exit_code == 0, res.output
+    assert "## Stages" in (run / "report.md").read_text()
     res = CliRunner().invoke(app, ["pebble", "--run-dir", str(run), "--preset", "tiny", "--sampler", "k-center"])
+    assert "--run-dir is deprecated" in res.stderr
     assert res.exit_code != 0 and "sampler" in str(res.exception)

@@ -194,3 +194,28 @@ def test_reward_fn_replaces_the_training_reward(tmp_path):
     out = train_sac(SACRunConfig(total_steps=150, progress=False), TINY, None, reward_fn=lambda o, a, n: 7.0)
     buf = out["buffer"]
     assert np.all(buf.rewards[:150] == 7.0) and not np.all(buf.env_rewards[:150] == 7.0)
+
+
+def test_run_checkpoint_cuts_a_newer_buffer_and_refuses_a_shorter_one(tmp_path):
+    """A crash between buffer.npz and state.pt leaves a longer buffer: loading cuts it to the state's size."""
+    from ptrl.errors import CheckpointError
+    from ptrl.rl.checkpoint import load_run_checkpoint, save_run_checkpoint
+
+    buf = ReplayBuffer(3, 1, 20)
+    rng = np.random.default_rng(0)
+    for t in range(10):
+        buf.add(rng.normal(size=3), [0.5], float(t), rng.normal(size=3), t in (3, 9), False)
+    save_run_checkpoint(tmp_path, buf, {"step": 10})
+    state, back = load_run_checkpoint(tmp_path, "SAC")
+    assert state["step"] == 10 and back.size == 10
+    np.testing.assert_array_equal(back.rewards[:10], buf.rewards[:10])
+    for t in range(10, 14):  # the buffer moves on and is saved, the state is not (the crash)
+        buf.add(rng.normal(size=3), [0.5], float(t), rng.normal(size=3), t == 13, False)
+    buf.save(tmp_path / "buffer.npz")
+    state, back = load_run_checkpoint(tmp_path, "SAC")
+    assert back.size == 10 and list(back.episode_starts) == [0, 4]
+    small = ReplayBuffer(3, 1, 20)
+    small.add(rng.normal(size=3), [0.5], 0.0, rng.normal(size=3), True, False)
+    small.save(tmp_path / "buffer.npz")
+    with pytest.raises(CheckpointError, match="shorter than the checkpoint"):
+        load_run_checkpoint(tmp_path, "SAC")

@@ -18,7 +18,19 @@ from ptrl.rl.rollout import rollout
 from ptrl.rl.sac import SAC
 from ptrl.teachers.backflip import full_rotations, rotations, upright
 
-__all__ = ["write_report"]
+__all__ = ["is_pebble_run", "write_report"]
+
+
+def is_pebble_run(run_dir: str | Path) -> bool:
+    """A folder `run_pebble` wrote (its config.json is a PebbleConfig), not a pipeline run (run.json)."""
+    run = Path(run_dir)
+    if (run / "run.json").exists() or not (run / "config.json").is_file():
+        return False
+    try:
+        cfg = json.loads((run / "config.json").read_text())
+    except ValueError:
+        return False
+    return isinstance(cfg, dict) and {"feedback_every", "unsup_steps", "sampler"} <= set(cfg)
 
 
 def write_report(run_dir: str | Path, *, video: bool = True, task: str | None = None,

@@ -40,17 +40,26 @@ def pipeline(
 
 
 def report(
-    run_dir: Path = typer.Argument(..., help="A folder written by `ptrl pipeline` or `ptrl demo`."),
+    run_dir: Path = typer.Argument(..., help="A folder written by `ptrl pipeline`, `ptrl demo` or `ptrl pebble`."),
     out: Path = typer.Option(None, "--out", "-o", help="HTML file to write (default: RUN_DIR/report.html)."),
     segments: int = typer.Option(None, help="How many highest- and lowest-return held-out segments get a "
                                             "reward/weight figure and a video (default: the run's config)."),
     video: bool = typer.Option(None, "--video/--no-video", help="Render segment videos (needs qpos/qvel in the "
                                                                  "dataset and offscreen OpenGL)."),
 ) -> None:
-    """Write one self-contained HTML page: results table, learning curves, preference accuracy, and the
-    learned reward r̂_t with PT's importance weight w_t along chosen segments (the paper's Figure 3)."""
+    """Write the run's report. Pipeline runs: one self-contained HTML page (results table, learning
+    curves, preference accuracy, the learned reward r̂_t with PT's importance weight w_t along chosen
+    segments, the paper's Figure 3). PEBBLE runs: report.md with its plots and the final policy's video."""
+    from ptrl.analysis.pebble_report import is_pebble_run
+    from ptrl.analysis.pebble_report import write_report as write_pebble_report
     from ptrl.analysis.report import write_report
 
+    if is_pebble_run(run_dir):
+        if out is not None or segments is not None:
+            raise typer.BadParameter("--out and --segments are for pipeline runs; a PEBBLE report is RUN_DIR/report.md")
+        path = write_pebble_report(run_dir, video=True if video is None else video, log=lambda m: typer.echo(m, err=True))
+        typer.echo(f"report: {path.resolve()}")
+        return
     path = write_report(run_dir, out, segments=segments, video=video, log=lambda m: typer.echo(m, err=True))
     typer.echo(f"report: {path.resolve()}")
 

@@ -153,6 +153,12 @@ class ReplayBuffer:
         )
 
     # ------------------------------------------------------------------ checkpoint
+    def truncate(self, n: int) -> None:
+        """Keep the first n rows, which end at an episode boundary (checkpoints are taken at episode ends)."""
+        self.size = int(n)
+        self._starts = [s for s in self._starts if s < n]
+        self._episode_open = False
+
     def save(self, path: str | Path) -> None:
         """Atomic .npz of the filled rows and the episode bookkeeping."""
         arrays = {k: v for k, v in self.columns().items()}

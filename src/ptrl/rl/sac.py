@@ -30,6 +30,7 @@ from ptrl.envs.make import episode_seed, make_env, mujoco_state
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.io import atomic_path, write_json_atomic
 from ptrl.rl.buffer import ReplayBuffer
+from ptrl.rl.checkpoint import load_run_checkpoint, save_run_checkpoint
 from ptrl.rl.networks import EnsembleCritic, TanhGaussianPolicy
 
 
@@ -320,24 +321,11 @@ def evaluate_policy(agent: SAC | TanhGaussianPolicy, task: str, episodes: int = 
 # ---------------------------------------------------------------------- checkpoint helpers
 def _save_checkpoint(folder: Path, agent: SAC, rng: np.random.Generator, buffer: ReplayBuffer,
                      st: dict[str, Any]) -> None:
-    """Buffer first, then state.pt (which names the buffer size), so a crash between leaves the
-    previous state.pt pointing at a buffer that is at least as long (checked on load)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    buffer.save(folder / "buffer.npz")
-    with atomic_path(folder / "state.pt") as tmp:
-        torch.save({"agent": agent.state_dict(), "rng": rng.bit_generator.state, "st": st,
-                    "buffer_size": buffer.size}, tmp)
+    save_run_checkpoint(folder, buffer, {"agent": agent.state_dict(), "rng": rng.bit_generator.state, "st": st})
 
 
 def _load_checkpoint(folder: Path, agent: SAC, rng: np.random.Generator) -> tuple[dict[str, Any], ReplayBuffer]:
-    try:
-        state = torch.load(folder / "state.pt", map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError) as exc:
-        raise CheckpointError(f"cannot read SAC checkpoint ({exc})", file=folder / "state.pt") from exc
-    buffer = ReplayBuffer.load(folder / "buffer.npz")
-    if buffer.size != state["buffer_size"]:
-        raise CheckpointError("replay buffer and agent state are from different steps", file=folder,
-                              field="buffer_size", found=buffer.size, expected=state["buffer_size"])
+    state, buffer = load_run_checkpoint(folder, "SAC")
     agent.load_state_dict(state["agent"])
     rng.bit_generator.state = state["rng"]
     st = state["st"]

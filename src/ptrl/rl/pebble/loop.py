@@ -21,9 +21,10 @@ from ptrl.data.episodes import EpisodeDataset
 from ptrl.data.preferences import SKIP, PreferenceSet
 from ptrl.data.queries import segment_arrays
 from ptrl.envs.make import episode_seed, make_env, mujoco_state
-from ptrl.errors import CheckpointError, ConfigError
+from ptrl.errors import ConfigError
 from ptrl.io import atomic_path, write_json_atomic
 from ptrl.rl.buffer import ReplayBuffer
+from ptrl.rl.checkpoint import load_run_checkpoint, save_run_checkpoint
 from ptrl.rl.entropy import RunningStd, state_entropy_reward
 from ptrl.rl.networks import EnsembleCritic
 from ptrl.rl.pebble.config import PebbleConfig, task_spec
@@ -384,31 +385,15 @@ def _result(cfg: PebbleConfig, st: PebbleState) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------- checkpoint
 def _save_checkpoint(folder: Path, agent, ensemble, rng, ent_stats, buffer, st) -> None:
-    """Buffer first, then state.pt naming the buffer size (a crash in between leaves the previous
-    state.pt, whose buffer prefix the new buffer.npz still holds: checked and cut on load)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    buffer.save(folder / "buffer.npz")
-    with atomic_path(folder / "state.pt") as tmp:
-        torch.save({"agent": agent.state_dict(), "ensemble": ensemble.state_dict(), "rng": rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(), "entropy": ent_stats.state_dict(), "st": dataclasses.asdict(st),
-                    "buffer_size": buffer.size, "buffer_rewards": buffer.rewards[: buffer.size].copy()}, tmp)
+    save_run_checkpoint(folder, buffer, {
+        "agent": agent.state_dict(), "ensemble": ensemble.state_dict(), "rng": rng.bit_generator.state,
+        "torch_rng": torch.get_rng_state(), "entropy": ent_stats.state_dict(), "st": dataclasses.asdict(st),
+        "buffer_rewards": buffer.rewards[: buffer.size].copy()})
 
 
 def _load_checkpoint(folder: Path, agent, ensemble, rng, ent_stats) -> tuple[PebbleState, ReplayBuffer]:
-    try:
-        state = torch.load(folder / "state.pt", map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError) as exc:
-        raise CheckpointError(f"cannot read PEBBLE checkpoint ({exc})", file=folder / "state.pt") from exc
-    buffer = ReplayBuffer.load(folder / "buffer.npz")
-    n = int(state["buffer_size"])
-    if buffer.size < n:
-        raise CheckpointError("replay buffer is shorter than the checkpoint says", file=folder / "buffer.npz",
-                              field="buffer_size", found=buffer.size, expected=n)
-    if buffer.size > n:  # a newer buffer.npz next to an older state.pt: drop the newer rows
-        buffer.size = n
-        buffer._starts = [s for s in buffer._starts if s < n]
-        buffer._episode_open = False
-    buffer.rewards[:n] = state["buffer_rewards"]
+    state, buffer = load_run_checkpoint(folder, "PEBBLE")
+    buffer.rewards[: buffer.size] = state["buffer_rewards"]  # the relabelled rewards as they were at the state
     agent.load_state_dict(state["agent"])
     ensemble.load_state_dict(state["ensemble"])
     rng.bit_generator.state = state["rng"]
