@@ -200,6 +200,28 @@ def test_functions_stay_short():
         "\n".join(long)
 
 
+#: Imports that stay inside functions outside the CLI, and why (the CLI imports each stage on demand,
+#: so `ptrl --help` and a mistyped option answer at once).
+LAZY_IMPORTS = {
+    "ptrl.envs.render": "chooses the OpenGL backend when imported; only code that renders should",
+}
+
+
+def test_library_imports_are_top_level():
+    inner = []
+    for m, path in MODULES.items():
+        if _package(m) == "ptrl.cli":
+            continue
+        for fn in ast.walk(ast.parse(path.read_text())):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for node in ast.walk(fn):
+                    if (isinstance(node, ast.ImportFrom) and (node.module or "").startswith("ptrl")
+                            and node.module not in LAZY_IMPORTS):
+                        inner.append(f"{path.relative_to(SRC)}:{node.lineno}: {node.module} inside {fn.name}")
+    assert not inner, "ptrl imports inside functions (move them to the top, or list them with a reason):\n" + \
+        "\n".join(inner)
+
+
 def test_the_parser_sees_imports_of_every_kind():
     """The rules are not vacuous: top-level, relative-free `from x import module` and function-level
     imports all become edges."""

@@ -22,10 +22,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors.torch import load_file, save_file
 
 from ptrl._version import __version__
-from ptrl.errors import CheckpointError
-from ptrl.io import atomic_path
+from ptrl.errors import CheckpointError, ConfigError
+from ptrl.io import atomic_path, json_default
+from ptrl.models import build_model
 
 FORMAT = "ptrl.reward_model"
 FORMAT_VERSION = 1
@@ -47,8 +49,6 @@ def save_reward_model(path: str | Path, model: torch.nn.Module, extra: dict[str,
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
-        from safetensors.torch import save_file
-
         save_file(tensors, str(tmp / WEIGHTS_FILE), metadata={"format": "pt", "ptrl_kind": str(model.kind)})
         config = describe.get("config", {})
         info: dict[str, Any] = {
@@ -71,7 +71,6 @@ def save_reward_model(path: str | Path, model: torch.nn.Module, extra: dict[str,
                 raise CheckpointError("extra checkpoint field collides with a reserved one", field=key,
                                       expected=f"a name other than {sorted(info)}")
             info[key] = value
-        from ptrl.io import json_default
 
         (tmp / INFO_FILE).write_text(json.dumps(info, indent=2, default=json_default) + "\n")
         _swap_in(tmp, path)
@@ -120,8 +119,6 @@ def load_reward_model(path: str | Path, *, map_location: str | torch.device = "c
         raise CheckpointError("weights file does not match model.json (corrupt or replaced)", file=weights,
                               field="weights.sha256", found=_sha256(weights)[:16] + "…",
                               expected=str(recorded)[:16] + "…")
-    from ptrl.errors import ConfigError
-    from ptrl.models import build_model
 
     try:
         model = build_model(info["kind"], dict(info["config"]))
@@ -129,8 +126,6 @@ def load_reward_model(path: str | Path, *, map_location: str | torch.device = "c
         raise CheckpointError(f"cannot rebuild the model from model.json ({exc})", file=folder / INFO_FILE,
                               field="kind/config", found=info["kind"]) from None
     try:
-        from safetensors.torch import load_file
-
         tensors = load_file(str(weights), device=str(map_location))
     except Exception as exc:  # safetensors raises its own error types for truncated/garbled files
         raise CheckpointError(f"cannot read the weights ({type(exc).__name__}: {exc})", file=weights) from None

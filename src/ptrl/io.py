@@ -9,6 +9,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path, suffix: str | None = None) -> Iterator[Path]:
@@ -45,8 +47,6 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
 
 def json_default(o: Any) -> Any:
     """`json.dumps(default=...)` for the values ptrl writes: numpy scalars and arrays, paths."""
-    import numpy as np
-
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

@@ -2,6 +2,7 @@
 best moving average, as the SAC yardstick compares runs with each other (benchmarks/sac_yardstick.py)."""
 from __future__ import annotations
 
+import csv
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,7 +16,6 @@ def read_curve(path: str | Path) -> np.ndarray:
     """A training curve as (episodes, 2): env steps at each episode end, and its return.
 
     Reads a `train_sac` curve.csv or, for a .json file, the SB3 meta.json `training_curve`."""
-    import csv
 
     path = Path(path)
     if path.suffix == ".json":

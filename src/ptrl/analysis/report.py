@@ -14,6 +14,7 @@ import base64
 import csv
 import dataclasses
 import html
+import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -23,10 +24,15 @@ import numpy as np
 
 from ptrl.analysis import plots
 from ptrl.analysis.checks import episode_length_checks, method_notes
+from ptrl.analysis.segments import score_segments
 from ptrl.analysis.tables import METHOD_LABELS, summarize, to_html
-from ptrl.errors import DataError
+from ptrl.checkpoint import load_reward_model
+from ptrl.data.preferences import PreferenceSet
+from ptrl.data.queries import QuerySet, segment_returns
+from ptrl.errors import DataError, PtrlError
 from ptrl.io import write_text_atomic
 from ptrl.layout import CHAIN_STAGES, SHARED_STAGES, RunLayout
+from ptrl.teachers import make_teacher
 
 LEARNED = ("pt", "mr", "nmr")
 
@@ -34,7 +40,6 @@ LEARNED = ("pt", "mr", "nmr")
 @dataclasses.dataclass
 class Section:
     """One titled block of the page; `body` is trusted HTML built by this module."""
-
     title: str
     body: str
     anchor: str = ""
@@ -316,8 +321,6 @@ def _accuracy(runs: Sequence[_Run]) -> Section:
 def _models_on_segments(run_dir: Path, manifest: Mapping[str, Any], runs: Sequence[_Run], segments: int,
                         video: bool, video_size: int, log: Callable[[str], None]) -> list[Section]:
     """Teacher agreement and Figure 3; both need the dataset and the trained models."""
-    from ptrl.data.preferences import PreferenceSet
-
     first = {}
     for r in runs:
         if r.method in LEARNED and r.reward and r.method not in first:
@@ -332,9 +335,6 @@ def _models_on_segments(run_dir: Path, manifest: Mapping[str, Any], runs: Sequen
         return [Section("Reward and importance weight along segments (Figure 3)",
                         f"<p class='note'>Cannot load the run's dataset: {html.escape(str(exc))}</p>", "figure3")]
     held = PreferenceSet.load(held_path, dataset=dataset)
-    from ptrl.checkpoint import load_reward_model
-
-    from ptrl.errors import PtrlError
 
     models, failed = {}, []
     for m, r in first.items():
@@ -352,9 +352,6 @@ def _models_on_segments(run_dir: Path, manifest: Mapping[str, Any], runs: Sequen
 def _agreement(run_dir: Path, dataset: Any, held: Any, first: Mapping[str, _Run],
                manifest: Mapping[str, Any]) -> Section:
     """How often the teacher, the oracle and each model pick the same segment of a held-out query."""
-    from ptrl.data.queries import QuerySet
-    from ptrl.teachers import make_teacher
-
     labels: dict[str, np.ndarray] = {"teacher": np.asarray(held.labels, dtype=np.float64)}
     if held.teacher.split(":")[0] != "oracle":
         try:
@@ -383,9 +380,6 @@ def _agreement(run_dir: Path, dataset: Any, held: Any, first: Mapping[str, _Run]
 def _figure3(dataset: Any, held: Any, models: Mapping[str, Any], first: Mapping[str, _Run],
              manifest: Mapping[str, Any], segments: int, video: bool, video_size: int,
              log: Callable[[str], None]) -> Section:
-    from ptrl.analysis.segments import score_segments
-    from ptrl.data.queries import segment_returns
-
     H = held.segment_length
     starts = np.unique(np.concatenate([held.starts_0, held.starts_1]))
     returns = segment_returns(dataset, starts, H)
@@ -430,8 +424,6 @@ def _figure3(dataset: Any, held: Any, models: Mapping[str, Any], first: Mapping[
 
 def _video(task: str, dataset: Any, start: int, length: int, weights: np.ndarray | None, size: int) -> str:
     """An embedded MP4 of the segment, or a note saying why there is none."""
-    import tempfile
-
     try:
         from ptrl.envs.render import render_segment, write_mp4
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import html
 import io
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -30,7 +31,6 @@ METHOD_LABELS: dict[str, str] = {
 @dataclasses.dataclass(frozen=True)
 class Summary:
     """One cell of the table: the values of one (row, column) group over seeds."""
-
     row: str
     column: str
     values: tuple[float, ...]
@@ -116,8 +116,6 @@ def to_csv(summaries: Sequence[Summary], value: str = "value") -> str:
 
 def to_html(summaries: Sequence[Summary], digits: int = 1, row_title: str = "task") -> str:
     """The same wide table as `to_markdown`, as an HTML <table> for the report."""
-    import html
-
     rows = _ordered([s.row for s in summaries])
     cols = _ordered([s.column for s in summaries], preferred=list(METHOD_LABELS))
     cell = {(s.row, s.column): s for s in summaries}

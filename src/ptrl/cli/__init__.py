@@ -1,7 +1,10 @@
 """The `ptrl` command line: one subcommand (group) per pipeline stage.
 
 Each stage's module in this package defines `register(app)`; the CLI stays thin and calls one
-library function per command, so everything here is also possible from Python.
+library function per command, so everything here is also possible from Python. Commands import
+their stage's library inside the command function: `ptrl --help`, `ptrl version` and a mistyped
+option answer without loading torch, gymnasium and MuJoCo. (Outside the CLI, imports are at the
+top of each module; tests/test_architecture.py lists the one exception, `ptrl.envs.render`.)
 """
 from __future__ import annotations
 

@@ -7,15 +7,25 @@ its generation config and fingerprint.
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 from pathlib import Path
 from typing import Any
 
-from ptrl.collect.locomotion import LOCOMOTION_KINDS, LocomotionCollectConfig, collect_locomotion, concat_datasets
+import torch
+
+from ptrl.collect.locomotion import (
+    LOCOMOTION_KINDS,
+    LocomotionCollectConfig,
+    _bounds,
+    collect_locomotion,
+    concat_datasets,
+)
 from ptrl.collect.maze import MAZE_KINDS, PLAY_CELLS, GridPlanner, MazeCollectConfig, collect_maze
 from ptrl.collect.writer import write_d4rl_hdf5, write_dataset
 from ptrl.envs.registry import get_task
-from ptrl.errors import ConfigError
+from ptrl.errors import CheckpointError, ConfigError
+from ptrl.rl.buffer import ReplayBuffer
 from ptrl.rl.sac import SACConfig
 
 __all__ = ["LOCOMOTION_KINDS", "MAZE_KINDS", "PLAY_CELLS", "GridPlanner", "LocomotionCollectConfig",
@@ -64,13 +74,6 @@ def export_run(run_dir: str | Path, out: str | Path, kind: str = "medium-replay"
     every row of the last checkpoint. Lets one long SAC run (e.g. the SB3 yardstick run) also give
     the medium-replay dataset without training twice.
     """
-    import json
-
-    import torch
-
-    from ptrl.errors import CheckpointError
-    from ptrl.rl.buffer import ReplayBuffer
-
     run = Path(run_dir)
     state_path = run / "checkpoint" / "state.pt"
     if not state_path.exists():
@@ -90,7 +93,6 @@ def export_run(run_dir: str | Path, out: str | Path, kind: str = "medium-replay"
         raise ConfigError("export_run makes replay datasets only", field="kind", found=kind,
                           expected=("medium-replay", "full-replay"))
     spec = get_task(task)
-    from ptrl.collect.locomotion import _bounds
 
     low, high = _bounds(task)
     ds = buf.to_dataset(end=end, action_low=low, action_high=high, source=f"ptrl export {run} {kind}",

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.envs.make import episode_seed, make_env, mujoco_state
@@ -166,8 +167,6 @@ def rollouts(task: str, policy: TanhGaussianPolicy | None, steps: int, *, seed: 
     episodes: list[list[tuple]] = [[] for _ in envs]
     bar = None
     if cfg.progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=steps, initial=min(buf.size, steps), desc=f"collect {task} {meta.get('policy', 'random')}",
                    unit="row", mininterval=2.0)
     last_ckpt = buf.size

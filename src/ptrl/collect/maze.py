@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.envs.make import episode_seed, make_env, mujoco_state
@@ -63,7 +64,6 @@ class MazeCollectConfig:
 
 class GridPlanner:
     """Shortest paths on a maze map (1 = wall, anything else = free), by BFS from each goal cell."""
-
     def __init__(self, maze_map: list[list[Any]]) -> None:
         self.free = np.array([[c != 1 and c != "1" for c in row] for row in maze_map], bool)
         self.cells = [tuple(int(x) for x in rc) for rc in np.argwhere(self.free)]
@@ -143,8 +143,6 @@ def collect_maze(cfg: MazeCollectConfig, work: Path) -> EpisodeDataset:
     work.mkdir(parents=True, exist_ok=True)
     bar = None
     if cfg.progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=cfg.steps, initial=min(buf.size, cfg.steps), desc=f"collect {cfg.task} {cfg.kind}",
                    unit="row", mininterval=2.0)
 

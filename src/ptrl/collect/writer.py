@@ -10,16 +10,16 @@ import json
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 from ptrl.data.episodes import EpisodeDataset
+from ptrl.data.loaders import save_npz
 from ptrl.io import atomic_path
 
 
 def write_d4rl_hdf5(dataset: EpisodeDataset, path: str | Path, config: dict[str, Any] | None = None) -> Path:
     """Atomically write `dataset` (flat rows, file order = row order) to a D4RL-layout hdf5."""
-    import h5py
-
     path = Path(path)
     with atomic_path(path, suffix=".tmp.hdf5") as tmp:
         with h5py.File(tmp, "w") as f:
@@ -55,7 +55,5 @@ def write_dataset(dataset: EpisodeDataset, path: str | Path, config: dict[str, A
     """By extension: .hdf5/.h5 → D4RL layout, .npz → ptrl's npz (config kept in the metadata)."""
     path = Path(path)
     if path.suffix.lower() == ".npz":
-        from ptrl.data.loaders import save_npz
-
         return save_npz(dataset.replace(metadata={**dataset.metadata, "config": config or {}}), path)
     return write_d4rl_hdf5(dataset, path, config)

@@ -22,6 +22,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 from ptrl.data._npzio import read_npz, require, write_npz
@@ -77,8 +78,6 @@ def load_d4rl_hdf5(path: str | Path, flatten: str = "none", *, max_episode_steps
     rows the official code indexes (module docstring). `max_episode_steps` is only used when the
     file has no timeouts (qlearning_dataset's fallback; D4RL MuJoCo tasks use 1000).
     """
-    import h5py
-
     path = Path(path)
     if flatten not in FLATTEN_MODES:
         raise DataError("unknown flatten mode", file=path, field="flatten", found=flatten, expected=FLATTEN_MODES)

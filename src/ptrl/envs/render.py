@@ -9,23 +9,22 @@ The OpenGL backend is chosen when this module is imported, before MuJoCo creates
 """
 from __future__ import annotations
 
-import ctypes.util
 import hashlib
-import os
 import re
 import subprocess
 import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+import imageio_ffmpeg
 import numpy as np
+from tqdm import tqdm
 
 from ptrl.envs.gl import GL_BACKEND
 from ptrl.envs.make import make_env, set_mujoco_state
+from ptrl.envs.registry import get_task
 from ptrl.errors import ConfigError, DataError
 from ptrl.io import atomic_path
-
-
 
 #: Reduced shadow quality (feasibility.md §2): ~3x faster than MuJoCo's default on llvmpipe.
 SHADOW_SIZE = 1024
@@ -43,8 +42,6 @@ _GL_LOCK = threading.RLock()
 # ---------------------------------------------------------------------- renderer
 def _render_env(task: str, width: int, height: int):
     """One cached offscreen environment per (task, size); reusing it avoids new GL contexts."""
-    from ptrl.envs.registry import get_task
-
     key = (task, width, height)
     env = _RENDER_ENVS.get(key)  # callers hold _GL_LOCK
     if env is None:
@@ -119,8 +116,6 @@ def gl_available() -> tuple[bool, str]:
 def render_state(task: str, qpos: np.ndarray, qvel: np.ndarray, *, width: int = 480, height: int = 480,
                  goal: np.ndarray | None = None) -> np.ndarray:
     """One frame (h, w, 3) uint8 of a MuJoCo state."""
-    from ptrl.envs.registry import get_task
-
     with _GL_LOCK:
         env = _render_env(task, width, height)
         if goal is not None and hasattr(env.unwrapped, "update_target_site_pos"):
@@ -181,8 +176,6 @@ def render_segment(task: str, dataset, start: int, length: int, *, width: int = 
     goals = dataset.goals
     rows = range(start, start + length)
     if progress:
-        from tqdm import tqdm
-
         rows = tqdm(rows, desc="render", unit="frame")
     frames = np.empty((length, height, width, 3), np.uint8)
     for k, i in enumerate(rows):
@@ -240,8 +233,6 @@ def write_mp4(frames: np.ndarray, path: str | Path, fps: int = 30, crf: int = 23
 
 def probe_video(path: str | Path) -> dict[str, object]:
     """codec, profile, pix_fmt, width, height of a video's first stream (parsed from ffmpeg -i)."""
-    import imageio_ffmpeg
-
     proc = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)],
                           capture_output=True, text=True)
     m = re.search(r"Video: (\w+)(?: \(([^)]*)\))?.*?, (\w+)(?:\([^)]*\))?, (\d+)x(\d+)", proc.stderr)
@@ -305,7 +296,6 @@ class VideoCache:
     Rendering dominates (≈ 3 s per 100-frame 480² segment here), so every segment is rendered once.
     Files are written atomically, so concurrent requests at worst render twice, never corrupt.
     """
-
     def __init__(self, root: str | Path, *, width: int = 480, height: int = 480, fps: int = 30) -> None:
         self.root = Path(root)
         self.width, self.height, self.fps = width, height, fps

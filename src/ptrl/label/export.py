@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import select
 
+from ptrl.data.preferences import PreferenceSet
 from ptrl.label.db import Database
 from ptrl.label.schema import Annotator, Label, Project, Query
 from ptrl.label.store import SKIP
@@ -55,8 +56,6 @@ def majority_value(values: Sequence[float]) -> float:
 
 def export_preferences(db: Database, project_id: int, *, majority: bool = False):
     """The project's labels as a `ptrl.data.preferences.PreferenceSet` (teacher "human")."""
-    from ptrl.data.preferences import PreferenceSet
-
     with db.session() as s:
         p = s.get(Project, project_id)
         meta = {"source": "ptrl.label", "project": p.name, "task": p.task, "k": p.k,

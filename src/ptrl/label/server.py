@@ -5,12 +5,22 @@ import dataclasses
 import logging
 from pathlib import Path
 
+import numpy as np
+import uvicorn
+from sqlalchemy import select
+
+from ptrl.data import QuerySet, load_dataset
+from ptrl.envs.registry import get_task
 from ptrl.errors import ConfigError
+from ptrl.io import write_json_atomic, write_text_atomic
 from ptrl.label import store
 from ptrl.label.app import AppConfig, create_app
 from ptrl.label.db import DEFAULT_DB, Database
+from ptrl.label.export import agreement_report, label_rows, report_csv, write_export
 from ptrl.label.instructions import default_instructions
+from ptrl.label.schema import Query
 from ptrl.label.videos import FolderVideos, RenderedVideos, VideoSource
+from ptrl.teachers import make_teacher
 
 log = logging.getLogger("ptrl.label")
 
@@ -18,7 +28,6 @@ log = logging.getLogger("ptrl.label")
 @dataclasses.dataclass
 class ServeConfig:
     """Everything `ptrl serve` needs; the defaults serve one researcher on localhost."""
-
     dataset: Path
     queries: Path
     prefs_out: Path
@@ -40,9 +49,6 @@ class ServeConfig:
 
 def prepare(cfg: ServeConfig) -> tuple[Database, store.ProjectInfo, VideoSource, object, str | None]:
     """Load data, open (or create) the project and the first admin; returns what create_app needs."""
-    from ptrl.data import QuerySet, load_dataset
-    from ptrl.envs.registry import get_task
-
     get_task(cfg.task)
     if cfg.k < 1:
         raise ConfigError("labels per query must be at least 1", field="k", found=cfg.k)
@@ -72,8 +78,6 @@ def prepare(cfg: ServeConfig) -> tuple[Database, store.ProjectInfo, VideoSource,
 
 def serve(cfg: ServeConfig) -> None:
     """Run the labelling server until Ctrl-C; the export is written at shutdown too."""
-    import uvicorn
-
     db, project, videos, dataset, admin_token = prepare(cfg)
     app = create_app(db, project, videos, dataset=dataset, config=AppConfig(
         prefs_out=Path(cfg.prefs_out), majority=cfg.majority, prefetch=cfg.prefetch, autosave_s=cfg.autosave_s,
@@ -104,8 +108,6 @@ def pick_project(db: Database, name: str | None) -> store.ProjectInfo:
 
 def export_project(db_url: str, out: Path, *, project: str | None = None, majority: bool = False):
     """`ptrl serve export`: the project's labels as a PreferenceSet written to `out`."""
-    from ptrl.label.export import write_export
-
     db = Database(db_url)
     return write_export(db, pick_project(db, project).id, out, majority=majority)
 
@@ -113,11 +115,6 @@ def export_project(db_url: str, out: Path, *, project: str | None = None, majori
 def agreement_project(db_url: str, out: Path, *, project: str | None = None, teacher: str | None = None,
                       dataset: Path | None = None) -> dict:
     """`ptrl serve agreement`: agreement report written as JSON or CSV (by `out`'s suffix)."""
-    import numpy as np
-
-    from ptrl.io import write_json_atomic, write_text_atomic
-    from ptrl.label.export import agreement_report, label_rows, report_csv
-
     db = Database(db_url)
     p = pick_project(db, project)
     rows = label_rows(db, p.id)
@@ -125,10 +122,6 @@ def agreement_project(db_url: str, out: Path, *, project: str | None = None, tea
     if teacher is not None:
         if dataset is None:
             raise ConfigError("a scripted teacher needs the dataset", field="dataset", expected="--dataset PATH")
-        from ptrl.data import QuerySet, load_dataset
-        from ptrl.label.schema import Query
-        from ptrl.teachers import make_teacher
-        from sqlalchemy import select
 
         ds = load_dataset(dataset)
         with db.session() as s:

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ptrl.data.episodes import EpisodeDataset
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.io import atomic_path
 
@@ -26,7 +27,6 @@ class ReplayBuffer:
     qpos / qvel are the state *before* the step. Arrays are allocated lazily by numpy (np.empty does
     not touch memory until rows are written), so a 1M-row buffer costs only what it holds.
     """
-
     def __init__(self, obs_dim: int, act_dim: int, capacity: int = 1_000_000, *, nq: int = 0, nv: int = 0,
                  goal_dim: int = 0) -> None:
         if capacity <= 0:
@@ -132,8 +132,6 @@ class ReplayBuffer:
         The last row is flagged as a timeout when it does not end an episode itself, as D4RL
         files flag their cut last episode.
         """
-        from ptrl.data.episodes import EpisodeDataset
-
         n = self.size if end is None else min(int(end), self.size)
         cols = self.columns(n)
         timeouts = cols["timeouts"].copy()

@@ -28,13 +28,15 @@ from collections.abc import Callable
 from typing import Any, Protocol
 
 import numpy as np
+import torch
 
+from ptrl.envs.make import make_env
+from ptrl.envs.registry import get_task
 from ptrl.errors import ConfigError
 
 
 class OnlineReward(Protocol):
     """r̂ of the running episode, step by step (used for the r̂_{t−1}-augmented state)."""
-
     def reset(self) -> None:
         """Start a new episode."""
 
@@ -51,7 +53,6 @@ class RewardModelInLoop:
     `transform` maps raw r̂ to the scale the policy was trained on (e.g. the dataset's normalisation
     r ↦ r / (R_max − R_min) · T + 0.5 for locomotion); identity when None.
     """
-
     def __init__(self, model: Any, window: int, transform: Callable[[float], float] | None = None) -> None:
         if window < 1:
             raise ConfigError("window must be at least 1", field="window", found=window)
@@ -63,8 +64,6 @@ class RewardModelInLoop:
         self._obs, self._act = [], []
 
     def __call__(self, observation: np.ndarray, action: np.ndarray) -> float:
-        import torch
-
         self._obs.append(np.asarray(observation, dtype=np.float32))
         self._act.append(np.asarray(action, dtype=np.float32))
         obs = np.stack(self._obs[-self.window:])[None]  # (1, L, ds)
@@ -114,9 +113,6 @@ def evaluate(policy: Any, task: Any, episodes: int = 10, seed: int = 0, *,
     episodes), mean length, success rate (None where the env reports no success), and the
     per-episode lists.
     """
-    from ptrl.envs.make import make_env
-    from ptrl.envs.registry import get_task
-
     spec = get_task(task) if isinstance(task, str) else task
     if episodes < 1:
         raise ConfigError("need at least one episode", field="episodes", found=episodes)

@@ -44,13 +44,16 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn import functional as F
+from tqdm.auto import tqdm
 
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.errors import CheckpointError, ConfigError, DataError, reject_unknown_fields
 from ptrl.io import atomic_path, write_json_atomic
 from ptrl.precision import PRECISIONS, resolve_precision
+from ptrl.rl.evaluate import evaluate
 
 CHECKPOINT_NAME = "checkpoint.pt"
 AGENT_WEIGHTS = "agent.safetensors"
@@ -62,7 +65,6 @@ _FORMAT = "ptrl-iql-v1"
 @dataclasses.dataclass
 class IQLConfig:
     """IQL hyperparameters. Defaults: official IQL `configs/mujoco_config.py` (= PT's locomotion runs)."""
-
     expectile: float = 0.7            # τ of the expectile loss (mujoco 0.7, antmaze 0.9, adroit 0.7)
     temperature: float = 3.0          # β of the AWR weights (mujoco 3.0, antmaze 10.0, adroit 0.5)
     dropout: float | None = None      # actor dropout (adroit 0.1, others none)
@@ -164,7 +166,6 @@ class TransitionTable:
     One `index_select` per batch gathers every column, and (s, a) is a contiguous column range, so
     the critic reads it as a view. `rows` maps table rows back to dataset rows.
     """
-
     table: torch.Tensor   # (M, 2·ds + da + 2)
     rows: np.ndarray      # (M,) dataset row of each table row
     obs_dim: int          # ds, including the r̂_{t−1} feature when augmented
@@ -240,7 +241,6 @@ class IQLMLP(nn.Module):
     `activate_final` keeps the ReLU (and dropout) after the last layer, as the policy trunk does.
     Dropout draws its mask from an explicit generator so runs (and resumed runs) repeat exactly.
     """
-
     def __init__(self, dims: list[int], generator: torch.Generator, activate_final: bool = False,
                  dropout: float | None = None) -> None:
         super().__init__()
@@ -268,7 +268,6 @@ class IQLCriticEnsemble(nn.Module):
     Hidden weights are (E, in, out) for `baddbmm`; the 1-wide output layer is an elementwise
     multiply-and-sum, because a batched matmul with one output column is ~10× slower on a CPU.
     """
-
     def __init__(self, in_dim: int, hidden: tuple[int, ...], generator: torch.Generator, ensemble: int = 2) -> None:
         super().__init__()
         dims = [in_dim, *hidden]
@@ -333,7 +332,6 @@ class FlatParameters:
     `grad`; Adam and the Polyak average then touch one tensor per network instead of one per layer,
     which is most of the per-step Python cost of a 256-wide MLP on a CPU.
     """
-
     def __init__(self, module: nn.Module, with_grad: bool = True) -> None:
         params = list(module.parameters())
         total = sum(p.numel() for p in params)
@@ -358,7 +356,6 @@ class FlatAdam:
     Uses the fused kernel behind `torch.optim.Adam(fused=True)`, called once per group, without the
     optimiser's per-parameter bookkeeping. Same arithmetic (tested against torch.optim.Adam).
     """
-
     def __init__(self, flats: list[FlatParameters], betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8) -> None:
         self.flats, self.betas, self.eps = flats, betas, eps
@@ -394,7 +391,6 @@ class FlatAdam:
 # ============================================================================ the learner
 class IQL:
     """Networks, optimisers and the update. `update(batch)` is one gradient step on all networks."""
-
     def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, seed: int = 0, compile: bool = False) -> None:
         """`compile=True` runs the two loss functions through `torch.compile` (fuses the elementwise
         work; ~10 % fewer CPU-seconds per update here, after ~10 s (fp32) to ~1 min (bf16) of
@@ -526,7 +522,6 @@ class IQLPolicy:
     With `augment_prev_reward`, the observation it expects is s_t ⊕ r̂_{t−1}; `ptrl.rl.evaluate`
     appends r̂_{t−1} from an online reward model (see `evaluate(..., online_reward=)`).
     """
-
     def __init__(self, actor: GaussianPolicy, augment_prev_reward: bool = False,
                  goal_conditioned: bool = False) -> None:
         self.actor = actor.eval()
@@ -542,8 +537,6 @@ class IQLPolicy:
 # ============================================================================ saving the agent
 def save_agent(path: str | Path, agent: IQL, extra: Mapping[str, Any] | None = None) -> Path:
     """Write the policy as `agent.safetensors` + `agent.json` in folder `path` (portable, no pickle)."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().clone() for k, v in agent.actor.state_dict().items()}  # unshare the flat buffer
@@ -557,8 +550,6 @@ def save_agent(path: str | Path, agent: IQL, extra: Mapping[str, Any] | None = N
 
 def load_policy(path: str | Path) -> tuple[IQLPolicy, dict[str, Any]]:
     """Load a saved IQL policy from a run folder (or its `agent.json`); returns (policy, metadata)."""
-    from safetensors.torch import load_file
-
     path = Path(path)
     folder = path.parent if path.name in (AGENT_JSON, AGENT_WEIGHTS) else path
     meta_file, weights_file = folder / AGENT_JSON, folder / AGENT_WEIGHTS
@@ -585,7 +576,6 @@ def load_policy(path: str | Path) -> tuple[IQLPolicy, dict[str, Any]]:
 @dataclasses.dataclass
 class IQLResult:
     """What `train_iql` leaves behind: the agent, its evaluations and where the files are."""
-
     agent: IQL
     out_dir: Path
     steps: int
@@ -627,8 +617,6 @@ def train_iql(
     step (checkpointed, no final evaluation), for time-boxed sessions; calling again resumes.
     `compile` passes through to `IQL` (torch.compile of the losses).
     """
-    from ptrl.rl.evaluate import evaluate
-
     log = logger or logging.getLogger("ptrl.iql")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -681,8 +669,6 @@ def train_iql(
 
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=config.max_steps, initial=agent.step, desc="IQL", unit="step", dynamic_ncols=True)
     t0, s0 = time.perf_counter(), agent.step
     agent.actor.train()

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from ptrl.envs.make import episode_seed, make_env, mujoco_state
 from ptrl.errors import CheckpointError, ConfigError
@@ -37,7 +38,6 @@ from ptrl.rl.networks import EnsembleCritic, TanhGaussianPolicy
 @dataclasses.dataclass
 class SACConfig:
     """Defaults: Stable-Baselines3 2.x SAC / Haarnoja et al. (2018b) Table 1."""
-
     lr: float = 3e-4                 # Adam, actor, critics and temperature
     batch_size: int = 256
     gamma: float = 0.99
@@ -64,7 +64,6 @@ class SACConfig:
 
 class SAC:
     """The agent: policy, twin critics with targets, learned temperature α."""
-
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None, *,
                  action_low: np.ndarray | None = None, action_high: np.ndarray | None = None,
                  seed: int = 0) -> None:
@@ -167,7 +166,6 @@ def load_policy(path: str | Path) -> TanhGaussianPolicy:
 @dataclasses.dataclass
 class SACRunConfig:
     """How long to train and what to record (the agent's own settings live in SACConfig)."""
-
     task: str = "hopper"
     total_steps: int = 300_000           # the SB3 yardstick's budget (BENCHMARKS.md, SAC yardstick)
     seed: int = 0
@@ -194,7 +192,6 @@ def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str 
     replaces the environment reward for learning (env rewards are still stored and logged).
     Returns the result dict (also in result.json); `buffer` holds the ReplayBuffer.
     """
-
     torch.set_num_threads(1)
     sac_cfg = sac_cfg or SACConfig()
     run = Path(run_dir) if run_dir is not None else None
@@ -299,7 +296,6 @@ def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str 
 def evaluate_policy(agent: SAC | TanhGaussianPolicy, task: str, episodes: int = 5, seed: int = 0,
                     deterministic: bool = True) -> tuple[float, float]:
     """Mean and std of the return over `episodes` episodes (deterministic actions by default)."""
-
     env = make_env(task)
     actor = agent.actor if isinstance(agent, SAC) else agent
     rets = []
@@ -345,7 +341,6 @@ def _rewrite_csv(path: Path, rows: list, header=("env_steps", "episode_return", 
 def _progress(cfg: SACRunConfig, initial: int):
     if not cfg.progress:
         return None
-    from tqdm import tqdm
 
     return tqdm(total=cfg.total_steps, initial=initial, desc=f"SAC {cfg.task}", unit="step", mininterval=2.0)
 

@@ -23,6 +23,7 @@ from typing import Any
 import torch
 
 from ptrl.errors import ConfigError
+from ptrl.models import build_model
 from ptrl.training.config import TrainConfig
 
 KINDS = ("pt", "mr", "nmr")
@@ -31,7 +32,6 @@ KINDS = ("pt", "mr", "nmr")
 @dataclasses.dataclass(frozen=True)
 class Preset:
     """A model config (without obs/act dims, which come from the dataset) and a TrainConfig."""
-
     kind: str
     name: str
     model: Mapping[str, Any]
@@ -44,7 +44,6 @@ class Preset:
     def build(self, obs_dim: int, act_dim: int, *, generator: torch.Generator | None = None,
               **overrides: Any) -> torch.nn.Module:
         """A freshly initialised model of this preset (init drawn from `generator`)."""
-        from ptrl.models import build_model
 
         return build_model(self.kind, self.model_config(obs_dim, act_dim, **overrides), generator=generator)
 

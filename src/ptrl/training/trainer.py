@@ -18,8 +18,8 @@ parameters an uninterrupted run would have (same seed, CPU, same thread count).
 from __future__ import annotations
 
 import contextlib
-import functools
 import dataclasses
+import functools
 import hashlib
 import math
 import time
@@ -30,9 +30,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from ptrl._version import __version__
 from ptrl.checkpoint import load_training_state, save_reward_model, save_training_state
+from ptrl.data.queries import segment_arrays
 from ptrl.errors import CheckpointError, ConfigError, DataError
 from ptrl.io import write_json_atomic
 from ptrl.precision import resolve_precision
@@ -49,7 +51,6 @@ _RESUME_FREE_FIELDS = ("progress", "num_threads", "eval_batch_size", "checkpoint
 # ---------------------------------------------------------------------------------- data
 class PairBatch(NamedTuple):
     """B query pairs: segment σ⁰ and σ¹ inputs and the label y (1 = σ¹ preferred)."""
-
     observations_0: torch.Tensor  # (B, H, ds)
     actions_0: torch.Tensor  # (B, H, da)
     timesteps_0: torch.Tensor  # (B, H) int64, 1..H
@@ -74,8 +75,6 @@ def make_pairs(dataset: Any, prefs: Any, clip_actions: float | None = 0.999) -> 
 
     Actions are clipped to ±`clip_actions` first, as the official main does before segmenting (L144).
     """
-    from ptrl.data.queries import segment_arrays
-
     recorded = getattr(prefs, "dataset_fingerprint", None)
     if recorded is not None and recorded != _dataset_fingerprint(dataset):
         raise DataError("the preference set was labelled on a different dataset (its start rows would point "
@@ -238,7 +237,6 @@ class TrainResult:
     folder IQL should use (the best-by-selection-loss checkpoint; the final one when no evaluation
     after epoch 0 beat epoch 0 by min_delta, as the official code falls back to model.pkl).
     """
-
     model: torch.nn.Module
     out_dir: Path
     best_checkpoint: Path
@@ -256,7 +254,6 @@ class TrainResult:
 # ---------------------------------------------------------------------------------- trainer
 class RewardTrainer:
     """Trains one reward model on one preference set; `fit()` runs (or resumes) the whole loop."""
-
     def __init__(self, model: torch.nn.Module, prefs: Any, dataset: Any, config: TrainConfig,
                  out_dir: str | Path, *, seed: int, logger: Callable[[dict[str, Any]], None] | None = None) -> None:
         if not isinstance(config, TrainConfig):
@@ -308,8 +305,6 @@ class RewardTrainer:
         write_json_atomic(self.out_dir / "split.json", {
             "validation": cfg.validation, "seed": self.seed,
             "train_queries": self.query_index[self.train_idx], "val_queries": self.query_index[self.val_idx]})
-
-        from tqdm.auto import tqdm
 
         bar = tqdm(total=self.total_steps, initial=st["step"], disable=not cfg.progress, unit="step",
                    desc=f"train {getattr(self.model, 'kind', 'model')}", dynamic_ncols=True)

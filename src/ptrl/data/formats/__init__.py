@@ -8,6 +8,8 @@
 from ptrl.data.formats.ipl import read_ipl, write_ipl
 from ptrl.data.formats.official_pt import read_official_pt, write_official_pt
 from ptrl.data.formats.uni_rlhf import read_uni_rlhf, write_uni_rlhf
+from ptrl.data.preferences import PreferenceSet
+from ptrl.errors import ConfigError
 
 FORMATS = {
     "official-pt": (read_official_pt, write_official_pt),
@@ -21,9 +23,6 @@ __all__ = ["FORMATS", "read_ipl", "read_official_pt", "read_uni_rlhf", "write_ip
 
 def read_preferences(path, fmt: str, *, dataset=None, segment_length: int | None = None):
     """Read preferences in `fmt` ("ptrl", "official-pt", "uni-rlhf", "ipl"); IPL needs `dataset`."""
-    from ptrl.data.preferences import PreferenceSet
-    from ptrl.errors import ConfigError
-
     if fmt == "ptrl":
         return PreferenceSet.load(path, dataset=dataset)
     if fmt == "official-pt":
@@ -40,8 +39,6 @@ def read_preferences(path, fmt: str, *, dataset=None, segment_length: int | None
 
 def write_preferences(prefs, path, fmt: str, *, dataset=None, skipped: str = "error", overwrite: bool = False):
     """Write `prefs` in `fmt`; IPL needs `dataset` to fill the segments."""
-    from ptrl.errors import ConfigError
-
     if fmt == "ptrl":
         return prefs.save(path)
     if fmt == "official-pt":

@@ -19,7 +19,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ptrl.data.queries import _with_file, segment_arrays, segment_returns
+from ptrl.data.preferences import PreferenceSet
+from ptrl.data.queries import _with_file, check_fingerprint, segment_arrays, segment_returns
 from ptrl.errors import DataError
 from ptrl.io import atomic_path
 
@@ -33,8 +34,6 @@ _KEYS = ("obs_1", "obs_2", "action_1", "action_2", "label")
 def write_ipl(prefs: PreferenceSet, path: str | Path, dataset: EpisodeDataset, *,
               allow_fingerprint_mismatch: bool = False) -> Path:
     """Fill both segments of every query from `dataset` and write the IPL npz atomically."""
-    from ptrl.data.queries import check_fingerprint
-
     path = Path(path)
     check_fingerprint(prefs.dataset_fingerprint, dataset, "<preferences>", allow_fingerprint_mismatch)
     h = prefs.segment_length
@@ -55,8 +54,6 @@ def write_ipl(prefs: PreferenceSet, path: str | Path, dataset: EpisodeDataset, *
 
 def read_ipl(path: str | Path, dataset: EpisodeDataset, *, teacher: str = "ipl") -> PreferenceSet:
     """PreferenceSet from an IPL npz, with start rows found in `dataset` (module docstring)."""
-    from ptrl.data.preferences import PreferenceSet
-
     path = Path(path)
     if not path.is_file():
         raise DataError("file not found", file=path, expected="an IPL/CPL feedback .npz")

@@ -19,6 +19,7 @@ import numpy as np
 
 from ptrl.data.formats._folder import staged_folder
 from ptrl.data.formats._pickle import as_index_array, dump_pickle, ints_from_labels, labels_from_ints, load_pickle
+from ptrl.data.preferences import PreferenceSet
 from ptrl.errors import DataError
 
 if TYPE_CHECKING:
@@ -42,8 +43,6 @@ def read_official_pt(folder: str | Path, H: int | None = None, *, dataset: Episo
 
     With `dataset`, the segments are checked against it and its fingerprint is recorded.
     """
-    from ptrl.data.preferences import PreferenceSet
-
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError("folder not found", file=folder, expected="the official human_label/<env>/ folder")

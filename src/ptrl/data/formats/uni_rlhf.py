@@ -19,6 +19,7 @@ import numpy as np
 from ptrl.data.formats._folder import staged_folder
 from ptrl.data.formats._pickle import as_index_array, dump_pickle, ints_from_labels, labels_from_ints, load_pickle
 from ptrl.data.formats.official_pt import _drop_or_refuse_skipped
+from ptrl.data.preferences import PreferenceSet
 from ptrl.errors import DataError
 
 if TYPE_CHECKING:
@@ -36,8 +37,6 @@ def _parse(name: str) -> re.Match[str] | None:
 def read_uni_rlhf(folder: str | Path, *, num: int | None = None, length: int | None = None,
                   dataset: EpisodeDataset | None = None) -> PreferenceSet:
     """PreferenceSet from a Uni-RLHF label folder; `num` / `length` pick one set when several are present."""
-    from ptrl.data.preferences import PreferenceSet
-
     folder = Path(folder)
     if not folder.is_dir():
         raise DataError("folder not found", file=folder, expected="a Uni-RLHF <env>_human_labels/ folder")
