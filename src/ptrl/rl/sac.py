@@ -164,6 +164,19 @@ def load_policy(path: str | Path) -> TanhGaussianPolicy:
 
 # ---------------------------------------------------------------------- training loop
 @dataclasses.dataclass
+class SACState:
+    """What a SAC run has done so far (checkpointed as a dict beside the agent and the buffer)."""
+
+    step: int = 0
+    episodes: int = 0
+    curve: list[tuple] = dataclasses.field(default_factory=list)  # curve.csv rows
+    evals: list[tuple] = dataclasses.field(default_factory=list)  # eval.csv rows
+    cut_step: int | None = None  # env step at which the stop_return cut was reached
+    wall: float = 0.0
+    done: bool = False
+
+
+@dataclasses.dataclass
 class SACRunConfig:
     """How long to train and what to record (the agent's own settings live in SACConfig)."""
     task: str = "hopper"
@@ -204,11 +217,11 @@ def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str 
     buffer = ReplayBuffer(obs_dim, act_dim, min(sac_cfg.buffer_size, cfg.total_steps),
                           nq=qpos0.size, nv=qvel0.size)
     rng = np.random.default_rng(cfg.seed)
-    st: dict[str, Any] = {"step": 0, "episodes": 0, "curve": [], "evals": [], "cut_step": None, "wall": 0.0}
+    st = SACState()
     if run is not None and (run / "checkpoint" / "state.pt").exists():
         st, buffer = _load_checkpoint(run / "checkpoint", agent, rng)
-        _rewrite_csv(run / "curve.csv", st["curve"])
-        _rewrite_csv(run / "eval.csv", st["evals"], header=_EVAL_HEADER)
+        _rewrite_csv(run / "curve.csv", st.curve)
+        _rewrite_csv(run / "eval.csv", st.evals, header=_EVAL_HEADER)
     if run is not None:
         run.mkdir(parents=True, exist_ok=True)
         write_json_atomic(run / "config.json", {"train": dataclasses.asdict(cfg), "sac": dataclasses.asdict(sac_cfg)})
@@ -216,14 +229,14 @@ def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str 
             _rewrite_csv(run / "curve.csv", [])
         if cfg.eval_every and not (run / "eval.csv").exists():
             _rewrite_csv(run / "eval.csv", [], header=_EVAL_HEADER)
-    recent = deque((r for _, r, *_ in st["curve"][-cfg.stop_window:]), maxlen=cfg.stop_window)
-    obs, _ = env.reset(seed=episode_seed(cfg.seed, st["episodes"]))
-    ep_ret, ep_len, last_ckpt = 0.0, 0, st["step"]
+    recent = deque((r for _, r, *_ in st.curve[-cfg.stop_window:]), maxlen=cfg.stop_window)
+    obs, _ = env.reset(seed=episode_seed(cfg.seed, st.episodes))
+    ep_ret, ep_len, last_ckpt = 0.0, 0, st.step
     metrics: dict[str, float] = {}
-    t0 = time.perf_counter() - st["wall"]
-    step = st["step"]
-    finished = st.get("done", False) and (step >= cfg.total_steps or (cfg.stop_at_cut and st["cut_step"] is not None))
-    bar = None if finished else _progress(cfg, st["step"])
+    t0 = time.perf_counter() - st.wall
+    step = st.step
+    finished = st.done and (step >= cfg.total_steps or (cfg.stop_at_cut and st.cut_step is not None))
+    bar = None if finished else _progress(cfg, st.step)
     while step < cfg.total_steps and not finished:
         qpos, qvel = mujoco_state(env)
         if step < sac_cfg.learning_starts:
@@ -242,33 +255,33 @@ def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str 
         if term or trunc:
             wall = time.perf_counter() - t0
             row = (step, round(ep_ret, 3), ep_len, round(wall, 1), round(metrics.get("alpha", 1.0), 5))
-            st["curve"].append(row)
+            st.curve.append(row)
             recent.append(ep_ret)
             if run is not None:
                 with open(run / "curve.csv", "a", newline="") as f:
                     csv.writer(f).writerow(row)
-            st["episodes"] += 1
+            st.episodes += 1
             if on_episode is not None:
                 on_episode({"step": step, "return": ep_ret, "length": ep_len})
             if bar is not None:
                 bar.set_postfix(ret=f"{ep_ret:.0f}", avg10=f"{np.mean(recent):.0f}", alpha=f"{metrics.get('alpha', 1):.3f}")
-            if (cfg.stop_return is not None and st["cut_step"] is None and len(recent) == cfg.stop_window
+            if (cfg.stop_return is not None and st.cut_step is None and len(recent) == cfg.stop_window
                     and np.mean(recent) >= cfg.stop_return):
-                st["cut_step"] = step
+                st.cut_step = step
                 if run is not None:
                     agent.save_policy(run / "policy_cut.pt")
-            obs, _ = env.reset(seed=episode_seed(cfg.seed, st["episodes"]))
+            obs, _ = env.reset(seed=episode_seed(cfg.seed, st.episodes))
             ep_ret, ep_len = 0.0, 0
             if cfg.eval_every and step // cfg.eval_every > (step - row[2]) // cfg.eval_every:
                 m, s = evaluate_policy(agent, cfg.task, cfg.eval_episodes, seed=10_000 + step)
-                st["evals"].append((step, round(m, 2), round(s, 2)))
+                st.evals.append((step, round(m, 2), round(s, 2)))
                 if run is not None:
                     with open(run / "eval.csv", "a", newline="") as f:
-                        csv.writer(f).writerow(st["evals"][-1])
-            if st["cut_step"] is not None and cfg.stop_at_cut:
+                        csv.writer(f).writerow(st.evals[-1])
+            if st.cut_step is not None and cfg.stop_at_cut:
                 break
             if run is not None and step - last_ckpt >= cfg.checkpoint_every:
-                st["step"], st["wall"] = step, time.perf_counter() - t0
+                st.step, st.wall = step, time.perf_counter() - t0
                 _save_checkpoint(run / "checkpoint", agent, rng, buffer, st)
                 last_ckpt = step
         else:
@@ -279,13 +292,13 @@ def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str 
         bar.close()
     buffer.end_episode()
     if not finished:
-        st["step"], st["wall"] = step, time.perf_counter() - t0
+        st.step, st.wall = step, time.perf_counter() - t0
         if run is not None:  # final state, so a caller killed after training does not train again
-            st["done"] = True
+            st.done = True
             _save_checkpoint(run / "checkpoint", agent, rng, buffer, st)
-    result = {"task": cfg.task, "env_steps": step, "episodes": st["episodes"], "updates": agent.num_updates,
-              "wall_s": round(st["wall"], 1), "cut_step": st["cut_step"],
-              "last10_return": float(np.mean([r for _, r, *_ in st["curve"][-10:]])) if st["curve"] else None}
+    result = {"task": cfg.task, "env_steps": step, "episodes": st.episodes, "updates": agent.num_updates,
+              "wall_s": round(st.wall, 1), "cut_step": st.cut_step,
+              "last10_return": float(np.mean([r for _, r, *_ in st.curve[-10:]])) if st.curve else None}
     if run is not None:
         agent.save_policy(run / "policy_final.pt")
         write_json_atomic(run / "result.json", result)
@@ -316,16 +329,18 @@ def evaluate_policy(agent: SAC | TanhGaussianPolicy, task: str, episodes: int = 
 
 # ---------------------------------------------------------------------- checkpoint helpers
 def _save_checkpoint(folder: Path, agent: SAC, rng: np.random.Generator, buffer: ReplayBuffer,
-                     st: dict[str, Any]) -> None:
-    save_run_checkpoint(folder, buffer, {"agent": agent.state_dict(), "rng": rng.bit_generator.state, "st": st})
+                     st: SACState) -> None:
+    save_run_checkpoint(folder, buffer, {"agent": agent.state_dict(), "rng": rng.bit_generator.state,
+                                         "st": dataclasses.asdict(st)})
 
 
-def _load_checkpoint(folder: Path, agent: SAC, rng: np.random.Generator) -> tuple[dict[str, Any], ReplayBuffer]:
+def _load_checkpoint(folder: Path, agent: SAC, rng: np.random.Generator) -> tuple[SACState, ReplayBuffer]:
     state, buffer = load_run_checkpoint(folder, "SAC")
     agent.load_state_dict(state["agent"])
     rng.bit_generator.state = state["rng"]
-    st = state["st"]
-    st["curve"] = [tuple(r) for r in st["curve"]]
+    st = SACState(**state["st"])
+    st.curve = [tuple(r) for r in st.curve]
+    st.evals = [tuple(r) for r in st.evals]
     return st, buffer
 
 
