@@ -19,7 +19,8 @@ import torch
 
 from ptrl.data import load_dataset
 from ptrl.rl.evaluate import evaluate
-from ptrl.rl.iql import IQL, IQLConfig, normalize_true_rewards, transition_table
+from ptrl.relabel.normalize import normalize_true_rewards
+from ptrl.rl.iql import IQL, IQLConfig, transition_table
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "hopper-v5-sac-medium-replay.hdf5"
 

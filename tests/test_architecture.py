@@ -32,7 +32,6 @@ LAYERS: list[set[str]] = [
 
 #: Modules allowed over the size limit, and why.
 LONG_MODULES = {
-    "ptrl.rl.iql": "one readable file per algorithm (CORL style): config, networks, update, loop",
     "ptrl.training.trainer": "the resumable training loop with its pair batching and evaluation",
     "ptrl.analysis.report": "one HTML page, one function per section",
 }
@@ -40,7 +39,7 @@ MAX_LINES = 500
 
 #: Functions allowed over the length limit, and why.
 LONG_FUNCTIONS = {
-    ("ptrl.rl.iql", "train_iql"): "the whole offline loop in one place (CORL style): resume, sample, update, evaluate",
+    ("ptrl.rl.iql.train", "train_iql"): "the whole offline loop in one place (CORL style): resume, sample, update, evaluate",
     ("ptrl.rl.sac", "train_sac"): "the whole online loop in one place (CORL style), like train_iql",
     ("ptrl.cli.serve", "register"): "the `ptrl serve` sub-commands, each a few lines, registered together",
     ("ptrl.collect.maze", "collect_maze"): "one planner-driven collection loop with its checkpointing",
