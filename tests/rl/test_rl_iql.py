@@ -272,6 +272,7 @@ def test_bf16_update_stays_close_to_fp32(order):
     _, qa, _ = a._value_loss(batch[:, :4], batch[:, :6])
     _, qb, _ = b._value_loss(batch[:, :4], batch[:, :6])
     assert torch.equal(qa, qb) and qb.dtype == torch.float32  # targets stay fp32
+    init = {name: [p.detach().clone() for p in getattr(a, name).parameters()] for name in ("actor", "critic", "value")}
     g = torch.Generator().manual_seed(1)
     ma, mb = [], []
     for _ in range(20):
@@ -281,10 +282,11 @@ def test_bf16_update_stays_close_to_fp32(order):
     for k in ("value_loss", "critic_loss", "actor_loss", "v", "q"):
         np.testing.assert_allclose([m[k] for m in mb], [m[k] for m in ma], rtol=0.05, atol=0.02, err_msg=k)
     for name in ("actor", "critic", "value"):
-        for p, q in zip(getattr(a, name).parameters(), getattr(b, name).parameters()):
+        for p, q, p0 in zip(getattr(a, name).parameters(), getattr(b, name).parameters(), init[name]):
             assert q.dtype == torch.float32
-            # 20 Adam steps move each weight by ≤ 20·lr; bf16 may change the direction, not the scale
-            assert (p - q).abs().max().item() < 20 * 3e-4, name
+            # bf16 follows fp32's path: its weights sit within 15 % of the distance fp32 travelled (measured:
+            # ≤ 4.4 %); a run that learned something else (another seed) is ~100 % away
+            assert (p - q).norm() <= 0.15 * (p - p0).norm(), name
     assert not all(torch.equal(p, q) for p, q in zip(a.critic.parameters(), b.critic.parameters()))
 
 
@@ -367,7 +369,12 @@ def test_cli_train_iql_then_evaluate(tmp_path):
                               "--task", "hopper", "--steps", "5", "--out", str(out16), "--eval-every", "0",
                               "--eval-episodes", "1", "--precision", "bf16"])
     assert res.exit_code == 0, res.output
-    assert json.loads((out16 / "config.json").read_text())["iql"]["precision"] == "bf16"
+    cfg16 = json.loads((out16 / "config.json").read_text())
+    assert cfg16["iql"]["precision"] == "bf16" and cfg16["precision_in_use"] == "bf16"
+    auto = json.loads((out / "config.json").read_text())  # the default: auto, resolved for this CPU
+    from ptrl.precision import resolve_precision
+
+    assert auto["iql"]["precision"] == "auto" and auto["precision_in_use"] == resolve_precision("auto")
 
 
 @pytest.mark.slow
