@@ -39,7 +39,7 @@ def live_server(tmp_path: Path, datasets_dir: Path):
         pytest.skip(f"no offscreen OpenGL: {why}")
     import uvicorn
 
-    from ptrl.data import QuerySet, load_d4rl_hdf5, sample_queries
+    from ptrl.data import load_d4rl_hdf5, sample_queries
     from ptrl.label import store
     from ptrl.label.app import AppConfig, create_app
     from ptrl.label.server import ServeConfig, prepare

@@ -1,7 +1,6 @@
 """SAC: the math of its pieces, learning on a tiny problem, relabelling, and exact resume."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
