@@ -27,7 +27,7 @@ import torch
 
 from ptrl.models import build_model
 from ptrl.training import TrainConfig, make_optimizer, optimizer_step
-from ptrl.training.trainer import PairBatch
+from ptrl.training.step import PairBatch
 
 PAIRS, H, OBS, ACT = 256, 100, 11, 3
 

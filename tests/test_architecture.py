@@ -32,7 +32,6 @@ LAYERS: list[set[str]] = [
 
 #: Modules allowed over the size limit, and why.
 LONG_MODULES = {
-    "ptrl.training.trainer": "the resumable training loop with its pair batching and evaluation",
     "ptrl.analysis.report": "one HTML page, one function per section",
 }
 MAX_LINES = 500

@@ -10,7 +10,7 @@ import torch
 
 from ptrl.training import TrainConfig, make_optimizer, make_schedule, optimizer_step
 from ptrl.training.schedule import WarmupCosine, official_warmup_steps
-from ptrl.training.trainer import PairBatch
+from ptrl.training.step import PairBatch
 
 
 @pytest.fixture(scope="module")

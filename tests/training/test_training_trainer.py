@@ -7,13 +7,14 @@ import json
 import numpy as np
 import pytest
 import torch
-from training_fixtures import ACT, H, OBS, tiny_dataset, tiny_prefs, tiny_pt_config
+from training_fixtures import ACT, OBS, H, tiny_dataset, tiny_prefs, tiny_pt_config
 
 import ptrl.checkpoint as ckpt
 from ptrl.errors import CheckpointError, ConfigError, DataError
 from ptrl.models import build_model
 from ptrl.training import TrainConfig, presets, train_reward_model
-from ptrl.training.trainer import RewardTrainer, split_indices
+from ptrl.training.step import split_indices
+from ptrl.training.trainer import RewardTrainer
 
 
 @pytest.fixture(scope="module")

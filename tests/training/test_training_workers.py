@@ -3,14 +3,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from training_fixtures import ACT, H, OBS, tiny_pt_config
+from training_fixtures import ACT, OBS, H, tiny_pt_config
 
 from ptrl.errors import ConfigError
 from ptrl.models import build_model
 from ptrl.training import TrainConfig
 from ptrl.training.loss import SKIP
 from ptrl.training.optim import make_optimizer
-from ptrl.training.trainer import PairBatch, optimizer_step
+from ptrl.training.step import PairBatch, optimizer_step
 
 
 def _batch(n: int = 9) -> PairBatch:

@@ -5,15 +5,8 @@ from ptrl.training.ensemble import RewardEnsemble
 from ptrl.training.loss import expected_calibration_error, preference_loss, preference_metrics
 from ptrl.training.optim import make_optimizer, make_schedule
 from ptrl.training.schedule import Constant, WarmupCosine
-from ptrl.training.trainer import (
-    PairBatch,
-    RewardTrainer,
-    TrainResult,
-    evaluate_pairs,
-    make_pairs,
-    optimizer_step,
-    train_reward_model,
-)
+from ptrl.training.step import PairBatch, evaluate_pairs, make_pairs, optimizer_step
+from ptrl.training.trainer import RewardTrainer, TrainResult, train_reward_model
 
 __all__ = [
     "Constant",

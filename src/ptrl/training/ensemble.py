@@ -21,7 +21,7 @@ from ptrl.models import build_model
 from ptrl.relabel import relabel
 from ptrl.training.config import TrainConfig
 from ptrl.training.optim import batches_per_epoch, make_optimizer, make_schedule
-from ptrl.training.trainer import evaluate_pairs, make_pairs, optimizer_step
+from ptrl.training.step import evaluate_pairs, make_pairs, optimizer_step
 
 __all__ = ["RewardEnsemble"]
 
