@@ -30,10 +30,8 @@ LAYERS: list[set[str]] = [
     {"ptrl.cli", "ptrl"},
 ]
 
-#: Modules allowed over the size limit, and why.
-LONG_MODULES = {
-    "ptrl.analysis.report": "one HTML page, one function per section",
-}
+#: Modules allowed over the size limit, and why (none at present).
+LONG_MODULES: dict[str, str] = {}
 MAX_LINES = 500
 
 #: Functions allowed over the length limit, and why.

@@ -4,7 +4,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-
 #: an evaluation whose episodes are shorter than this share of the reference length is flagged
 SHORT_EPISODE_SHARE = 0.5
 

@@ -10,12 +10,8 @@ w_t (appendix E) when the dataset stores MuJoCo state.
 """
 from __future__ import annotations
 
-import base64
 import csv
-import dataclasses
 import html
-import tempfile
-import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -24,25 +20,14 @@ import numpy as np
 
 from ptrl.analysis import plots
 from ptrl.analysis.checks import episode_length_checks, method_notes
-from ptrl.analysis.segments import score_segments
+from ptrl.analysis.page import Section, counts, fmt, img, render_page
+from ptrl.analysis.report_segments import ChainRecords, models_on_segments
 from ptrl.analysis.tables import METHOD_LABELS, summarize, to_html
-from ptrl.checkpoint import load_reward_model
-from ptrl.data.preferences import PreferenceSet
-from ptrl.data.queries import QuerySet, segment_returns
-from ptrl.errors import DataError, PtrlError
+from ptrl.errors import DataError
 from ptrl.io import write_text_atomic
 from ptrl.layout import CHAIN_STAGES, SHARED_STAGES, RunLayout
-from ptrl.teachers import make_teacher
 
 LEARNED = ("pt", "mr", "nmr")
-
-
-@dataclasses.dataclass
-class Section:
-    """One titled block of the page; `body` is trusted HTML built by this module."""
-    title: str
-    body: str
-    anchor: str = ""
 
 
 def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments: int | None = None,
@@ -69,7 +54,7 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments
     sections = [_results(runs, config, dataset_length.get("mean")), _overview(run_dir, manifest, runs),
                 _curves(run_dir, runs, config), _accuracy(runs)]
     log("report: agreement and segment figures")
-    sections += _models_on_segments(run_dir, manifest, runs, segments, video, rep.get("video_size", 256), log)
+    sections += models_on_segments(run_dir, manifest, runs, segments, video, rep.get("video_size", 256), log)
     page = render_page(f"ptrl report — {config.get('name', run_dir.name)}", sections)
     out = Path(out) if out is not None else layout.report
     write_text_atomic(out, page)
@@ -78,24 +63,14 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments
 
 
 # ---------------------------------------------------------------------- reading the run
-@dataclasses.dataclass
-class _Run:
-    method: str
-    seed: int
-    reward: dict[str, Any] | None
-    relabel: dict[str, Any] | None
-    iql: dict[str, Any] | None
-    evaluate: dict[str, Any] | None
-
-
-def _collect_runs(run_dir: Path, config: Mapping[str, Any]) -> list[_Run]:
+def _collect_runs(run_dir: Path, config: Mapping[str, Any]) -> list[ChainRecords]:
     layout = RunLayout(run_dir)
-    return [_Run(method, seed, *(layout.done(stage, method, seed) for stage in CHAIN_STAGES))
+    return [ChainRecords(method, seed, *(layout.done(stage, method, seed) for stage in CHAIN_STAGES))
             for seed in config.get("seeds", []) for method in config.get("methods", [])]
 
 
 # ---------------------------------------------------------------------- sections
-def _overview(run_dir: Path, manifest: Mapping[str, Any], runs: Sequence[_Run]) -> Section:
+def _overview(run_dir: Path, manifest: Mapping[str, Any], runs: Sequence[ChainRecords]) -> Section:
     config = manifest.get("config", {})
     fp = manifest.get("fingerprints", {})
     ds = fp.get("dataset_summary") or {}
@@ -105,11 +80,11 @@ def _overview(run_dir: Path, manifest: Mapping[str, Any], runs: Sequence[_Run]) 
         ("task", config.get("task")),
         ("dataset", f"{fp.get('dataset_path', config.get('dataset', {}).get('path'))} — "
                     f"{ds.get('transitions', '?')} transitions, {ds.get('episodes', '?')} episodes, "
-                    f"return mean {_f(ds.get('return', {}).get('mean'))} "
-                    f"(min {_f(ds.get('return', {}).get('min'))}, max {_f(ds.get('return', {}).get('max'))})"),
+                    f"return mean {fmt(ds.get('return', {}).get('mean'))} "
+                    f"(min {fmt(ds.get('return', {}).get('min'))}, max {fmt(ds.get('return', {}).get('max'))})"),
         ("dataset fingerprint", (fp.get("dataset") or "")[:16] + "…"),
         ("teacher", f"{tinfo.get('teacher', config.get('teacher', {}).get('spec'))}; training labels: "
-                    f"{_counts(tinfo.get('train'))}; held-out: {_counts(tinfo.get('heldout'))}"),
+                    f"{counts(tinfo.get('train'))}; held-out: {counts(tinfo.get('heldout'))}"),
         ("queries", f"{config.get('queries', {}).get('num_queries')} training + "
                     f"{config.get('queries', {}).get('heldout')} held-out, "
                     f"H = {config.get('queries', {}).get('segment_length')}"),
@@ -126,7 +101,7 @@ def _overview(run_dir: Path, manifest: Mapping[str, Any], runs: Sequence[_Run]) 
     return Section("Run", body, "run")
 
 
-def _timings(run_dir: Path, runs: Sequence[_Run]) -> str:
+def _timings(run_dir: Path, runs: Sequence[ChainRecords]) -> str:
     cells: dict[str, dict[str, str]] = {}
     shared = []
     for stage in SHARED_STAGES:
@@ -157,7 +132,7 @@ def _secs(done: Mapping[str, Any]) -> str:
     return f"{done.get('seconds', 0.0):.1f} s" + (f" ({cpu:.1f})" if cpu is not None else "")
 
 
-def _records(runs: Sequence[_Run], task: str = "") -> list[dict[str, Any]]:
+def _records(runs: Sequence[ChainRecords], task: str = "") -> list[dict[str, Any]]:
     recs = []
     for r in runs:
         info = (r.evaluate or {}).get("info", {})
@@ -168,7 +143,7 @@ def _records(runs: Sequence[_Run], task: str = "") -> list[dict[str, Any]]:
     return recs
 
 
-def _results(runs: Sequence[_Run], config: Mapping[str, Any], dataset_length: float | None = None) -> Section:
+def _results(runs: Sequence[ChainRecords], config: Mapping[str, Any], dataset_length: float | None = None) -> Section:
     task = config.get("task", "")
     recs = _records(runs, "score")
     score = summarize(recs, "normalized_score")
@@ -207,7 +182,7 @@ def _results(runs: Sequence[_Run], config: Mapping[str, Any], dataset_length: fl
     return Section("Results", body, "results")
 
 
-def _reward_stats(runs: Sequence[_Run]) -> str:
+def _reward_stats(runs: Sequence[ChainRecords]) -> str:
     """What IQL was trained on, per run: the scale and sign of the (normalised) rewards matter.
 
     Preferences between equal-length segments cannot identify a constant offset of r̂, yet on tasks
@@ -260,7 +235,7 @@ def _column(rows: Sequence[Mapping[str, str]], x: str, y: str) -> tuple[np.ndarr
     return np.asarray(xs), np.asarray(ys)
 
 
-def _curves(run_dir: Path, runs: Sequence[_Run], config: Mapping[str, Any]) -> Section:
+def _curves(run_dir: Path, runs: Sequence[ChainRecords], config: Mapping[str, Any]) -> Section:
     parts = []
     iql: dict[str, list] = {}
     ycol = None
@@ -275,7 +250,7 @@ def _curves(run_dir: Path, runs: Sequence[_Run], config: Mapping[str, Any]) -> S
             continue
         iql.setdefault(r.method, []).append(_column(rows, "step", ycol))
     if iql:
-        parts.append(_img(plots.plot_learning_curves(
+        parts.append(img(plots.plot_learning_curves(
             iql, ylabel="D4RL-normalised return" if ycol.startswith("normalized") else ycol,
             title=f"IQL evaluation during training ({config.get('iql', {}).get('eval_episodes')} episodes "
                   "per point)"), "IQL learning curves"))
@@ -290,7 +265,7 @@ def _curves(run_dir: Path, runs: Sequence[_Run], config: Mapping[str, Any]) -> S
             if rows:
                 curves.setdefault(r.method, []).append(_column(rows, "step", metric))
         if curves:
-            parts.append(_img(plots.plot_learning_curves(curves, xlabel="reward-model updates", ylabel=label,
+            parts.append(img(plots.plot_learning_curves(curves, xlabel="reward-model updates", ylabel=label,
                                                          title=f"reward model: {label}", width=560,
                                                          height=340),
                               f"reward model {label}"))
@@ -299,7 +274,7 @@ def _curves(run_dir: Path, runs: Sequence[_Run], config: Mapping[str, Any]) -> S
     return Section("Learning curves", "<div class='row'>" + "".join(parts) + "</div>" + note, "curves")
 
 
-def _accuracy(runs: Sequence[_Run]) -> Section:
+def _accuracy(runs: Sequence[ChainRecords]) -> Section:
     acc: dict[str, list[float]] = {}
     for r in runs:
         a = (r.reward or {}).get("info", {}).get("heldout_accuracy")
@@ -308,173 +283,10 @@ def _accuracy(runs: Sequence[_Run]) -> Section:
     if not acc:
         return Section("Preference accuracy", "<p class='note'>No reward model has been scored on held-out "
                                                "queries yet.</p>", "accuracy")
-    body = _img(plots.plot_bars(acc, ylabel="accuracy on held-out queries (non-tie labels)",
+    body = img(plots.plot_bars(acc, ylabel="accuracy on held-out queries (non-tie labels)",
                                 title="does the reward model agree with the teacher on queries it never saw?"),
                 "preference accuracy")
     body += "<ul>" + "".join(
         f"<li>{html.escape(METHOD_LABELS.get(m, m))}: {', '.join(f'{v:.3f}' for v in vals)}</li>"
         for m, vals in acc.items()) + "</ul>"
     return Section("Preference accuracy", body, "accuracy")
-
-
-# ---------------------------------------------------------------------- model outputs on segments
-def _models_on_segments(run_dir: Path, manifest: Mapping[str, Any], runs: Sequence[_Run], segments: int,
-                        video: bool, video_size: int, log: Callable[[str], None]) -> list[Section]:
-    """Teacher agreement and Figure 3; both need the dataset and the trained models."""
-    first = {}
-    for r in runs:
-        if r.method in LEARNED and r.reward and r.method not in first:
-            first[r.method] = r
-    held_path = RunLayout(run_dir).labels("heldout")
-    if not first or not held_path.exists():
-        return [Section("Reward and importance weight along segments (Figure 3)",
-                        "<p class='note'>Needs a trained reward model and held-out queries.</p>", "figure3")]
-    try:
-        dataset = RunLayout(run_dir).dataset_ref(manifest).load()
-    except Exception as exc:  # the report must still be written when the data moved
-        return [Section("Reward and importance weight along segments (Figure 3)",
-                        f"<p class='note'>Cannot load the run's dataset: {html.escape(str(exc))}</p>", "figure3")]
-    held = PreferenceSet.load(held_path, dataset=dataset)
-
-    models, failed = {}, []
-    for m, r in first.items():
-        try:
-            models[m] = load_reward_model(run_dir / r.reward["info"]["checkpoint"])
-        except PtrlError as exc:  # e.g. a checkpoint from an older ptrl: say so, keep the rest of the page
-            failed.append(f"<p class='note'>Cannot load the {html.escape(METHOD_LABELS.get(m, m))} checkpoint: "
-                          f"{html.escape(str(exc))}</p>")
-    fig3 = (_figure3(dataset, held, models, first, manifest, segments, video, video_size, log) if models else
-            Section("Reward and importance weight along segments (Figure 3)", "", "figure3"))
-    fig3.body = "".join(failed) + fig3.body
-    return [_agreement(run_dir, dataset, held, first, manifest), fig3]
-
-
-def _agreement(run_dir: Path, dataset: Any, held: Any, first: Mapping[str, _Run],
-               manifest: Mapping[str, Any]) -> Section:
-    """How often the teacher, the oracle and each model pick the same segment of a held-out query."""
-    labels: dict[str, np.ndarray] = {"teacher": np.asarray(held.labels, dtype=np.float64)}
-    if held.teacher.split(":")[0] != "oracle":
-        try:
-            oracle = make_teacher("oracle").label(dataset, QuerySet(held.starts_0, held.starts_1, held.segment_length,
-                                                                    dataset.fingerprint), np.random.default_rng(0))
-            labels["oracle"] = np.asarray(oracle.labels, dtype=np.float64)
-        except Exception:  # an oracle that needs information this dataset lacks: leave it out
-            pass
-    for method, r in first.items():
-        scores = RunLayout(run_dir).heldout_scores(method, r.seed)
-        if scores.exists():
-            with np.load(scores) as z:
-                d = z["score_1"] - z["score_0"]
-            labels[f"{METHOD_LABELS.get(method, method)} s{r.seed}"] = np.where(d > 0, 1.0, np.where(d < 0, 0.0, 0.5))
-    m = plots.teacher_agreement(labels)
-    body = _img(plots.plot_agreement(m, list(labels), title="agreement on held-out queries",
-                                     width=560, height=460), "teacher agreement")
-    body += (f"<p class='note'>teacher = {html.escape(held.teacher)}; oracle = the official scripted teacher "
-             "(the segment with the higher task return); PT s0 = PT trained with seed 0. "
-             "Fraction of held-out queries on which two judges prefer the same segment "
-             "(skipped queries left out; a model's judgement is the sign of its score difference, so ties by "
-             "the teacher never count as agreement with a model).</p>")
-    return Section("Agreement between teacher, oracle and models", body, "agreement")
-
-
-def _figure3(dataset: Any, held: Any, models: Mapping[str, Any], first: Mapping[str, _Run],
-             manifest: Mapping[str, Any], segments: int, video: bool, video_size: int,
-             log: Callable[[str], None]) -> Section:
-    H = held.segment_length
-    starts = np.unique(np.concatenate([held.starts_0, held.starts_1]))
-    returns = segment_returns(dataset, starts, H)
-    order = np.argsort(returns)
-    k = min(segments, starts.size // 2 if starts.size > 1 else 1)
-    chosen = [("highest", i) for i in order[::-1][:k]] + [("lowest", i) for i in order[:k]]
-    task = manifest.get("config", {}).get("task", "")
-    parts = [("<p class='note'>Held-out segments with the highest and the lowest task return. For each learned "
-              "model (its first seed): r̂_t, and for PT the importance weight w_t of the preference attention "
-              "(the paper's Figure 3); the dashed line is the task reward. "
-              + ("The video's rim brightness follows PT's w_t (appendix E)." if "pt" in models else "")
-              + "</p>")]
-    note_done = False
-    for which, i in chosen:
-        start = int(starts[i])
-        seg_title = f"{which} return: rows {start}–{start + H - 1}, task return {returns[i]:.1f}"
-        figs = []
-        w_pt = None
-        for method, model in models.items():
-            out = score_segments(model, dataset, np.array([start]), H)
-            w = None if out.weights is None else out.weights[0]
-            if method == "pt":
-                w_pt = w
-            figs.append(_img(plots.plot_reward_and_weight(
-                out.rewards[0], w, true_rewards=dataset.rewards[start:start + H],
-                title=f"{METHOD_LABELS.get(method, method)} (seed {first[method].seed})", width=400,
-                height=380 if w is not None else 260), f"{method} reward"))
-        media = ""
-        if video:
-            if not dataset.has_state:
-                if not note_done:
-                    media = ("<p class='note'>No video: this dataset stores no MuJoCo state (qpos/qvel), so its "
-                             "segments cannot be rendered.</p>")
-                    note_done = True
-            else:
-                log(f"report: rendering segment at row {start}")
-                media = _video(task, dataset, start, H, w_pt, video_size)
-        parts.append(f"<div class='segment'><h3>{html.escape(seg_title)}</h3><div class='row'>{''.join(figs)}"
-                     f"{media}</div></div>")
-    return Section("Reward and importance weight along segments (Figure 3)", "".join(parts), "figure3")
-
-
-def _video(task: str, dataset: Any, start: int, length: int, weights: np.ndarray | None, size: int) -> str:
-    """An embedded MP4 of the segment, or a note saying why there is none."""
-    try:
-        from ptrl.envs.render import render_segment, write_mp4
-
-        frames = render_segment(task, dataset, start, length, width=size, height=size, rim_weights=weights)
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "segment.mp4"
-            write_mp4(frames, path, fps=30)
-            data = base64.b64encode(path.read_bytes()).decode()
-    except Exception as exc:  # no OpenGL, no renderer module: the report still stands
-        return f"<p class='note'>No video: rendering failed ({html.escape(type(exc).__name__)}: " \
-               f"{html.escape(str(exc)[:200])}).</p>"
-    caption = "rim brightness = PT's w_t" if weights is not None else "segment video"
-    return (f"<figure><video controls loop muted autoplay playsinline width='{size}' height='{size}' "
-            f"src='data:video/mp4;base64,{data}'></video><figcaption>{caption}</figcaption></figure>")
-
-
-# ---------------------------------------------------------------------- page
-def _img(png: bytes, alt: str) -> str:
-    return f"<img alt='{html.escape(alt)}' src='data:image/png;base64,{base64.b64encode(png).decode()}'>"
-
-
-def _counts(c: Mapping[str, int] | None) -> str:
-    if not c:
-        return "–"
-    return ", ".join(f"{v} {k}" for k, v in c.items() if v or k != "skipped")
-
-
-def _f(x: Any) -> str:
-    return "?" if x is None else f"{float(x):.1f}"
-
-
-_CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,sans-serif;margin:0 auto;max-width:1180px;padding:16px;color:#222}
-h1{font-size:1.5em;margin:.3em 0}h2{border-bottom:1px solid #ddd;padding-bottom:4px;margin-top:1.6em}
-h3{font-size:1em;margin:.8em 0 .3em}nav a{margin-right:12px}
-table{border-collapse:collapse;margin:8px 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}
-table.results td{text-align:right;font-variant-numeric:tabular-nums}table.results td:first-child{text-align:left}
-table.kv th{background:#f5f5f5;white-space:nowrap}.note{color:#555;font-size:.9em}
-.row{display:flex;flex-wrap:wrap;gap:12px;align-items:flex-start}img{max-width:100%}
-figure{margin:0}figcaption{font-size:.8em;color:#555;text-align:center}
-td.warn{color:#b00020;font-weight:600}td.ok{color:#1b5e20}
-.segment{border:1px solid #eee;border-radius:6px;padding:6px 10px;margin:10px 0}
-"""
-
-
-def render_page(title: str, sections: Sequence[Section]) -> str:
-    """The complete HTML document (inline CSS, no external resource)."""
-    nav = " ".join(f"<a href='#{s.anchor}'>{html.escape(s.title)}</a>" for s in sections if s.anchor)
-    body = "".join(f"<section id='{s.anchor}'><h2>{html.escape(s.title)}</h2>{s.body}</section>" for s in sections)
-    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<meta name='viewport' content='width=device-width,initial-scale=1'><style>{_CSS}</style></head>"
-            f"<body><h1>{html.escape(title)}</h1><nav>{nav}</nav>{body}"
-            f"<p class='note'>Generated by ptrl on {stamp}.</p></body></html>\n")
