@@ -4,7 +4,7 @@
    so no cycles between packages).
 2. No import cycles between modules, function-level imports included.
 3. No private name (`_x`) imported from another package.
-4. Modules stay small (≤ 500 lines) and functions short (≤ 80 lines) unless listed below with the reason.
+4. Modules stay small (≤ 500 lines) and function bodies short (≤ 80 lines) unless listed below with the reason.
 """
 from __future__ import annotations
 
@@ -41,7 +41,6 @@ LONG_FUNCTIONS = {
     ("ptrl.cli.serve", "register"): "the `ptrl serve` sub-commands, each a few lines, registered together",
     ("ptrl.collect.maze", "collect_maze"): "one planner-driven collection loop with its checkpointing",
     ("ptrl.analysis.pebble_report", "write_report"): "one markdown page written top to bottom",
-    ("ptrl.collect.locomotion", "rollouts"): "vectorised rollouts with resumable chunks, one loop",
 }
 MAX_FUNCTION_LINES = 80
 
@@ -189,7 +188,8 @@ def test_functions_stay_short():
     for m, path in MODULES.items():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                n = node.end_lineno - node.lineno + 1
+                # the body, docstring included; a CLI command's signature is a list of declared options
+                n = node.end_lineno - node.body[0].lineno + 1
                 if n > MAX_FUNCTION_LINES and (m, node.name) not in LONG_FUNCTIONS:
                     long.append(f"{path.relative_to(SRC)}:{node.lineno}: {node.name} has {n} lines")
     assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them, or list them with a reason):\n" + \
@@ -216,6 +216,16 @@ def test_library_imports_are_top_level():
                         inner.append(f"{path.relative_to(SRC)}:{node.lineno}: {node.module} inside {fn.name}")
     assert not inner, "ptrl imports inside functions (move them to the top, or list them with a reason):\n" + \
         "\n".join(inner)
+
+
+def test_the_exception_lists_are_current():
+    """Every listed exception still needs its place (so the lists shrink as the code does)."""
+    for m in LONG_MODULES:
+        assert len(MODULES[m].read_text().splitlines()) > MAX_LINES, f"{m} is short now: drop it from LONG_MODULES"
+    for m, name in LONG_FUNCTIONS:
+        lengths = [n.end_lineno - n.body[0].lineno + 1 for n in ast.walk(ast.parse(MODULES[m].read_text()))
+                   if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.name == name]
+        assert lengths and max(lengths) > MAX_FUNCTION_LINES, f"{m}.{name} is short now: drop it from LONG_FUNCTIONS"
 
 
 def test_the_parser_sees_imports_of_every_kind():

@@ -3,29 +3,35 @@
 Thin wrappers: each command parses its arguments and calls one library function from ptrl.data /
 ptrl.teachers, so everything here is also a few lines of Python.
 """
+
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Optional
+from typing import Annotated, Any, Optional
 
 import numpy as np
 import typer
 
 from ptrl.cli import options as opt
 
-FLATTEN_HELP = ("Row layout for .hdf5 files: 'none' (every row, file order), 'd4rl-qlearning' (drop timeouts "
-                "and the last row, as d4rl.qlearning_dataset; the official PT labels index these rows) or "
-                "'d4rl-qlearning-antmaze' (the official AntMaze variant).")
+FLATTEN_HELP = (
+    "Row layout for .hdf5 files: 'none' (every row, file order), 'd4rl-qlearning' (drop timeouts "
+    "and the last row, as d4rl.qlearning_dataset; the official PT labels index these rows) or "
+    "'d4rl-qlearning-antmaze' (the official AntMaze variant)."
+)
 FORMATS_HELP = "ptrl (our npz), official-pt (human_label/<env>/ folder), uni-rlhf (label pickles folder), ipl (npz)"
 
-data_app = typer.Typer(help="Inspect and convert trajectory datasets (D4RL hdf5, Minari, ptrl npz).",
-                       no_args_is_help=True)
+data_app = typer.Typer(
+    help="Inspect and convert trajectory datasets (D4RL hdf5, Minari, ptrl npz).", no_args_is_help=True
+)
 queries_app = typer.Typer(help="Sample segment-pair queries from a dataset.", no_args_is_help=True)
-label_app = typer.Typer(help="Label queries with a scripted teacher (oracle, B-Pref, human-like).",
-                        no_args_is_help=True)
-prefs_app = typer.Typer(help="Inspect and convert preference files between ptrl and other tools' layouts.",
-                        no_args_is_help=True)
+label_app = typer.Typer(
+    help="Label queries with a scripted teacher (oracle, B-Pref, human-like).", no_args_is_help=True
+)
+prefs_app = typer.Typer(
+    help="Inspect and convert preference files between ptrl and other tools' layouts.", no_args_is_help=True
+)
 
 
 def register(app: typer.Typer) -> None:
@@ -64,9 +70,9 @@ def _fmt(v: Any) -> str:
 # ---------------------------------------------------------------------- ptrl data
 @data_app.command("info")
 def data_info(
-    path: Path = typer.Argument(..., help="Dataset: .hdf5 (D4RL layout), .npz (ptrl) or a Minari dataset folder."),
-    flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
-    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    path: Annotated[Path, typer.Argument(help="Dataset: .hdf5 (D4RL layout), .npz (ptrl) or a Minari dataset folder.")],
+    flatten: Annotated[str, typer.Option("--flatten", help=FLATTEN_HELP)] = "none",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Print size, episodes, returns, available columns and the fingerprint of a dataset."""
     ds = _load(path, flatten)
@@ -79,9 +85,11 @@ def data_info(
 
 @data_app.command("convert")
 def data_convert(
-    src: Path = typer.Argument(..., help="Input dataset (.hdf5, .npz or Minari folder)."),
-    dst: Path = typer.Argument(..., help="Output .npz (ptrl's versioned format: columns, episode starts, fingerprint)."),
-    flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
+    src: Annotated[Path, typer.Argument(help="Input dataset (.hdf5, .npz or Minari folder).")],
+    dst: Annotated[
+        Path, typer.Argument(help="Output .npz (ptrl's versioned format: columns, episode starts, fingerprint).")
+    ],
+    flatten: Annotated[str, typer.Option("--flatten", help=FLATTEN_HELP)] = "none",
 ) -> None:
     """Convert a dataset to ptrl's npz, optionally flattened the way the official code indexes it."""
     from ptrl.data import save_npz
@@ -97,17 +105,24 @@ def data_convert(
 # ---------------------------------------------------------------------- ptrl queries
 @queries_app.command("sample")
 def queries_sample(
-    dataset: Optional[Path] = opt.dataset("Dataset the segments are drawn from.", None),
-    num_queries: int = opt.num_queries("Number of query pairs M (the paper: 500 MuJoCo, 1000 AntMaze)."),
-    segment_length: int = opt.segment_length(),
-    seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same queries."),
-    out: Path = opt.out("Output query file (.npz)."),
-    flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
-    include_last_episode: bool = typer.Option(False, "--include-last-episode", help="Also draw from the last episode (the official code never does)."),
-    allow_exact_length: bool = typer.Option(False, "--allow-exact-length", help="Also use episodes of length exactly H (official: only > H)."),
-    dataset_arg: Optional[Path] = typer.Argument(None, hidden=True, metavar="DATASET"),
-    num: Optional[int] = opt.old("--num"),
-    length: Optional[int] = opt.old("--length"),
+    out: Annotated[Path, opt.out("Output query file (.npz).")],
+    dataset: Annotated[Optional[Path], opt.dataset("Dataset the segments are drawn from.")] = None,
+    num_queries: Annotated[
+        int, opt.num_queries("Number of query pairs M (the paper: 500 MuJoCo, 1000 AntMaze).")
+    ] = 500,
+    segment_length: Annotated[int, opt.segment_length()] = 100,
+    seed: Annotated[int, typer.Option("--seed", help="Random seed; the same seed gives the same queries.")] = 0,
+    flatten: Annotated[str, typer.Option("--flatten", help=FLATTEN_HELP)] = "none",
+    include_last_episode: Annotated[
+        bool,
+        typer.Option("--include-last-episode", help="Also draw from the last episode (the official code never does)."),
+    ] = False,
+    allow_exact_length: Annotated[
+        bool, typer.Option("--allow-exact-length", help="Also use episodes of length exactly H (official: only > H).")
+    ] = False,
+    dataset_arg: Annotated[Optional[Path], typer.Argument(hidden=True, metavar="DATASET")] = None,
+    num: Annotated[Optional[int], opt.old("--num")] = None,
+    length: Annotated[Optional[int], opt.old("--length")] = None,
 ) -> None:
     """Sample M segment pairs: episode uniform, offset uniform, each segment independently (official semantics)."""
     from ptrl.data import sample_queries
@@ -118,29 +133,44 @@ def queries_sample(
     num_queries = opt.prefer(num_queries, num, "--num", "--num-queries")
     length = opt.prefer(segment_length, length, "--length", "--segment-length")
     ds = _load(dataset, flatten)
-    q = sample_queries(ds, num_queries, length, rng=np.random.default_rng(seed), include_last_episode=include_last_episode,
-                       allow_exact_length=allow_exact_length)
+    q = sample_queries(
+        ds,
+        num_queries,
+        length,
+        rng=np.random.default_rng(seed),
+        include_last_episode=include_last_episode,
+        allow_exact_length=allow_exact_length,
+    )
     q.metadata["seed"] = seed
     q.save(out)
     eps = len(set(ds.episode_index[np.concatenate([q.starts_0, q.starts_1])].tolist()))
-    typer.echo(f"wrote {out}: {len(q)} queries, H={length}, segments from {eps} of {ds.num_episodes} episodes, "
-               f"dataset fingerprint {ds.fingerprint[:16]}")
+    typer.echo(
+        f"wrote {out}: {len(q)} queries, H={length}, segments from {eps} of {ds.num_episodes} episodes, "
+        f"dataset fingerprint {ds.fingerprint[:16]}"
+    )
 
 
 # ---------------------------------------------------------------------- ptrl label
 @label_app.command("scripted")
 def label_scripted(
-    paths: list[Path] = typer.Argument(..., metavar="QUERIES", help="Query file from `ptrl queries sample`."),
-    dataset: Optional[Path] = opt.dataset("Dataset the queries were sampled from.", None),
-    teacher: str = typer.Option("oracle", "--teacher", help=(
-        "Teacher spec: oracle | oracle:ties=equal | oracle:domain=antmaze | stochastic:beta=B | myopic:gamma=G | "
-        "mistake:eps=E | skip:eps=E | equal:eps=E | bpref:beta=..,gamma=..,eps_mistake=..,eps_skip=..,eps_equal=.. | "
-        "hopper-human | walker2d-human | antmaze-human | pointmaze-human (ties: :tie_frac=F relative to the spread of "
-        "the scores, the calibrated default for hopper/walker2d; :ties=absolute or :tie_margin=M a fixed margin). "
-        "See docs/data.md.")),
-    out: Path = opt.out("Output preference file (.npz, ptrl schema v1)."),
-    seed: int = typer.Option(0, "--seed", help="Seed for random teachers (stochastic, mistake)."),
-    flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
+    paths: Annotated[list[Path], typer.Argument(metavar="QUERIES", help="Query file from `ptrl queries sample`.")],
+    out: Annotated[Path, opt.out("Output preference file (.npz, ptrl schema v1).")],
+    dataset: Annotated[Optional[Path], opt.dataset("Dataset the queries were sampled from.")] = None,
+    teacher: Annotated[
+        str,
+        typer.Option(
+            "--teacher",
+            help=(
+                "Teacher spec: oracle | oracle:ties=equal | oracle:domain=antmaze | stochastic:beta=B | myopic:gamma=G | "
+                "mistake:eps=E | skip:eps=E | equal:eps=E | bpref:beta=..,gamma=..,eps_mistake=..,eps_skip=..,eps_equal=.. | "
+                "hopper-human | walker2d-human | antmaze-human | pointmaze-human (ties: :tie_frac=F relative to the spread of "
+                "the scores, the calibrated default for hopper/walker2d; :ties=absolute or :tie_margin=M a fixed margin). "
+                "See docs/data.md."
+            ),
+        ),
+    ] = "oracle",
+    seed: Annotated[int, typer.Option("--seed", help="Seed for random teachers (stochastic, mistake).")] = 0,
+    flatten: Annotated[str, typer.Option("--flatten", help=FLATTEN_HELP)] = "none",
 ) -> None:
     """Label every query with a scripted teacher and write a PreferenceSet."""
     from ptrl.data import QuerySet
@@ -165,10 +195,10 @@ def label_scripted(
 # ---------------------------------------------------------------------- ptrl prefs
 @prefs_app.command("info")
 def prefs_info(
-    path: Path = typer.Argument(..., help="Preference file (.npz, ptrl schema v1)."),
-    dataset: Optional[Path] = opt.dataset("Also check it against this dataset.", None),
-    flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
-    as_json: bool = typer.Option(False, "--json", help="Print as JSON."),
+    path: Annotated[Path, typer.Argument(help="Preference file (.npz, ptrl schema v1).")],
+    dataset: Annotated[Optional[Path], opt.dataset("Also check it against this dataset.")] = None,
+    flatten: Annotated[str, typer.Option("--flatten", help=FLATTEN_HELP)] = "none",
+    as_json: Annotated[bool, typer.Option("--json", help="Print as JSON.")] = False,
 ) -> None:
     """Print label counts, teacher, annotators and fingerprint; with --dataset, verify it fits."""
     from ptrl.data import PreferenceSet, segment_returns
@@ -188,25 +218,43 @@ def prefs_info(
 
 @prefs_app.command("convert")
 def prefs_convert(
-    src: Path = typer.Argument(..., help="Input: a file (ptrl, ipl) or folder (official-pt, uni-rlhf)."),
-    dst: Path = typer.Argument(..., help="Output: a file (ptrl, ipl) or folder (official-pt, uni-rlhf)."),
-    from_format: str = typer.Option(..., "--from", help=FORMATS_HELP),
-    to_format: str = typer.Option(..., "--to", help=FORMATS_HELP),
-    dataset: Optional[Path] = opt.dataset(
-        "Dataset the labels index (needed for ipl; checks bounds and records the fingerprint otherwise). For the "
-        "official/Uni-RLHF labels use the d4rl-qlearning flattening.", None),
-    flatten: str = typer.Option("none", "--flatten", help=FLATTEN_HELP),
-    segment_length: Optional[int] = opt.segment_length("Segment length H when the input does not say it.", None),
-    length: Optional[int] = opt.old("--length"),
-    drop_skipped: bool = typer.Option(False, "--drop-skipped", help="Drop skipped queries (official-pt/uni-rlhf cannot store them)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace label files already in an output folder."),
+    src: Annotated[Path, typer.Argument(help="Input: a file (ptrl, ipl) or folder (official-pt, uni-rlhf).")],
+    dst: Annotated[Path, typer.Argument(help="Output: a file (ptrl, ipl) or folder (official-pt, uni-rlhf).")],
+    from_format: Annotated[str, typer.Option("--from", help=FORMATS_HELP)],
+    to_format: Annotated[str, typer.Option("--to", help=FORMATS_HELP)],
+    dataset: Annotated[
+        Optional[Path],
+        opt.dataset(
+            "Dataset the labels index (needed for ipl; checks bounds and records the fingerprint otherwise). For the "
+            "official/Uni-RLHF labels use the d4rl-qlearning flattening."
+        ),
+    ] = None,
+    flatten: Annotated[str, typer.Option("--flatten", help=FLATTEN_HELP)] = "none",
+    segment_length: Annotated[
+        Optional[int], opt.segment_length("Segment length H when the input does not say it.")
+    ] = None,
+    length: Annotated[Optional[int], opt.old("--length")] = None,
+    drop_skipped: Annotated[
+        bool, typer.Option("--drop-skipped", help="Drop skipped queries (official-pt/uni-rlhf cannot store them).")
+    ] = False,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace label files already in an output folder.")
+    ] = False,
 ) -> None:
     """Convert preferences between ptrl's npz, the official PT folder, Uni-RLHF pickles and the IPL npz."""
     from ptrl.data.formats import convert_preferences
 
     ds = _load(dataset, flatten) if dataset is not None else None
     length = opt.prefer(segment_length, length, "--length", "--segment-length")
-    prefs = convert_preferences(src, dst, from_format, to_format, dataset=ds, segment_length=length,
-                                skipped="drop" if drop_skipped else "error", overwrite=overwrite)
+    prefs = convert_preferences(
+        src,
+        dst,
+        from_format,
+        to_format,
+        dataset=ds,
+        segment_length=length,
+        skipped="drop" if drop_skipped else "error",
+        overwrite=overwrite,
+    )
     counts = ", ".join(f"{k} {v}" for k, v in prefs.counts().items())
     typer.echo(f"wrote {dst} ({to_format}): {len(prefs)} queries, H={prefs.segment_length}: {counts}")

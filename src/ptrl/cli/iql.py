@@ -1,8 +1,10 @@
 """`ptrl train-iql` and `ptrl evaluate`: offline RL on a (relabelled) dataset, and scoring a policy."""
+
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -15,37 +17,90 @@ def register(app: typer.Typer) -> None:
 
 
 def train_iql_command(
-    dataset: Path = typer.Option(..., "--dataset", "-d", help="Offline dataset: .npz (ptrl), .hdf5 (D4RL layout) "
-                                                              "or a Minari folder."),
-    rewards: Path = typer.Option(None, "--rewards", "-r", help="Relabelled rewards (.npy, one per dataset row, "
-                                                               "e.g. from `ptrl relabel`). Without it IQL learns "
-                                                               "from the dataset's task rewards."),
-    task: str = typer.Option(..., "--task", "-t", help="ptrl task name (hopper, walker2d, antmaze-umaze, ...): "
-                                                       "picks the IQL settings of its domain and the evaluation env."),
-    steps: int = typer.Option(1_000_000, "--steps", help="Gradient steps (official: 1,000,000; the actor's "
-                                                         "cosine schedule decays over exactly these steps)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Run folder (logs, checkpoint.pt, agent.safetensors). "
-                                                      "Re-running with the same folder resumes."),
-    seed: int = typer.Option(0, help="Seed of network init, batch sampling, dropout and evaluation episodes."),
-    normalize: str = typer.Option("auto", help="'auto': relabelled rewards get ptrl.relabel.normalize's default "
-                                               "(minmax, docs/results.md), task rewards the IQL recipe "
-                                               "(locomotion ×1000/(R_max−R_min), antmaze −1); for relabelled "
-                                               "rewards also official | shifted | paper | minmax; 'none': as given."),
-    eval_every: int = typer.Option(5000, "--eval-every", help="Evaluate every k steps (official MuJoCo: 5000; "
-                                                              "0 = only at the end)."),
-    eval_episodes: int = typer.Option(10, "--eval-episodes", help="Episodes per evaluation (official: 10; "
-                                                                  "AntMaze 100)."),
-    update_order: str = typer.Option("official", "--update-order",
-                                     help="'official' (V first, then actor and critic read the new V) or "
-                                          "'joint' (CORL order, one backward, a little faster)."),
-    threads: int = typer.Option(1, help="torch threads (1 is fastest per core for 256-wide MLPs)."),
-    precision: str = typer.Option("auto", help="'auto' (bf16 on CPUs with bf16 units, AMX or AVX512-BF16, "
-                                               "else fp32), 'fp32' (the official numerics) or 'bf16' (autocast "
-                                               "for the networks; targets, losses and Adam stay fp32; about 1.6x "
-                                               "faster with bf16 units, ~12x slower without, BENCHMARKS.md)."),
-    compile: bool = typer.Option(False, "--compile", help="torch.compile the losses: ~15% faster updates "
-                                                          "after ~1 min of compilation (worth it for long runs)."),
-    no_resume: bool = typer.Option(False, "--no-resume", help="Start over even if the folder has a checkpoint."),
+    dataset: Annotated[
+        Path,
+        typer.Option("--dataset", "-d", help="Offline dataset: .npz (ptrl), .hdf5 (D4RL layout) or a Minari folder."),
+    ],
+    task: Annotated[
+        str,
+        typer.Option(
+            "--task",
+            "-t",
+            help="ptrl task name (hopper, walker2d, antmaze-umaze, ...): "
+            "picks the IQL settings of its domain and the evaluation env.",
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Run folder (logs, checkpoint.pt, agent.safetensors). Re-running with the same folder resumes.",
+        ),
+    ],
+    rewards: Annotated[
+        Path,
+        typer.Option(
+            "--rewards",
+            "-r",
+            help="Relabelled rewards (.npy, one per dataset row, "
+            "e.g. from `ptrl relabel`). Without it IQL learns "
+            "from the dataset's task rewards.",
+        ),
+    ] = None,
+    steps: Annotated[
+        int,
+        typer.Option(
+            "--steps",
+            help="Gradient steps (official: 1,000,000; the actor's cosine schedule decays over exactly these steps).",
+        ),
+    ] = 1_000_000,
+    seed: Annotated[
+        int, typer.Option(help="Seed of network init, batch sampling, dropout and evaluation episodes.")
+    ] = 0,
+    normalize: Annotated[
+        str,
+        typer.Option(
+            help="'auto': relabelled rewards get ptrl.relabel.normalize's default "
+            "(minmax, docs/results.md), task rewards the IQL recipe "
+            "(locomotion ×1000/(R_max−R_min), antmaze −1); for relabelled "
+            "rewards also official | shifted | paper | minmax; 'none': as given."
+        ),
+    ] = "auto",
+    eval_every: Annotated[
+        int, typer.Option("--eval-every", help="Evaluate every k steps (official MuJoCo: 5000; 0 = only at the end).")
+    ] = 5000,
+    eval_episodes: Annotated[
+        int, typer.Option("--eval-episodes", help="Episodes per evaluation (official: 10; AntMaze 100).")
+    ] = 10,
+    update_order: Annotated[
+        str,
+        typer.Option(
+            "--update-order",
+            help="'official' (V first, then actor and critic read the new V) or "
+            "'joint' (CORL order, one backward, a little faster).",
+        ),
+    ] = "official",
+    threads: Annotated[int, typer.Option(help="torch threads (1 is fastest per core for 256-wide MLPs).")] = 1,
+    precision: Annotated[
+        str,
+        typer.Option(
+            help="'auto' (bf16 on CPUs with bf16 units, AMX or AVX512-BF16, "
+            "else fp32), 'fp32' (the official numerics) or 'bf16' (autocast "
+            "for the networks; targets, losses and Adam stay fp32; about 1.6x "
+            "faster with bf16 units, ~12x slower without, BENCHMARKS.md)."
+        ),
+    ] = "auto",
+    compile: Annotated[
+        bool,
+        typer.Option(
+            "--compile",
+            help="torch.compile the losses: ~15% faster updates after ~1 min of compilation (worth it for long runs).",
+        ),
+    ] = False,
+    no_resume: Annotated[
+        bool, typer.Option("--no-resume", help="Start over even if the folder has a checkpoint.")
+    ] = False,
 ) -> None:
     """Train IQL (official per-domain settings) on a dataset whose rewards are relabelled or true."""
     import numpy as np
@@ -67,28 +122,43 @@ def train_iql_command(
         except (OSError, ValueError) as exc:
             raise DataError(f"cannot read rewards ({exc})", file=rewards, expected="a .npy array") from exc
         if relabelled.shape != (len(ds),):
-            raise DataError("rewards do not match the dataset", file=rewards, found=relabelled.shape,
-                            expected=f"({len(ds)},)")
-    r, how = iql_rewards(ds, spec.domain, spec.max_episode_steps, relabelled=relabelled, method=normalize,
-                         field="--normalize")
+            raise DataError(
+                "rewards do not match the dataset", file=rewards, found=relabelled.shape, expected=f"({len(ds)},)"
+            )
+    r, how = iql_rewards(
+        ds, spec.domain, spec.max_episode_steps, relabelled=relabelled, method=normalize, field="--normalize"
+    )
     ds = ds.with_rewards(r)
     typer.echo(f"rewards: {how} (mean {float(np.mean(r)):.3f}, min {float(np.min(r)):.3f}, max {float(np.max(r)):.3f})")
     config = IQLConfig.for_domain(spec.domain, max_steps=steps, update_order=update_order, precision=precision)
-    result = train_iql(ds, config, task=spec, out_dir=out, seed=seed, eval_every=eval_every or None,
-                       eval_episodes=eval_episodes, resume=not no_resume, compile=compile)
+    result = train_iql(
+        ds,
+        config,
+        task=spec,
+        out_dir=out,
+        seed=seed,
+        eval_every=eval_every or None,
+        eval_episodes=eval_episodes,
+        resume=not no_resume,
+        compile=compile,
+    )
     if result.final is not None:
         f = result.final
-        typer.echo(f"{spec.name} after {result.steps} steps: return {f['return_mean']:.1f} ± {f['return_std']:.1f}, "
-                   f"normalised {f['normalized_mean']:.1f} ± {f['normalized_std']:.1f}")
+        typer.echo(
+            f"{spec.name} after {result.steps} steps: return {f['return_mean']:.1f} ± {f['return_std']:.1f}, "
+            f"normalised {f['normalized_mean']:.1f} ± {f['normalized_std']:.1f}"
+        )
     typer.echo(f"policy: {out / 'agent.safetensors'}; logs: {out / 'eval.csv'}")
 
 
 def evaluate_command(
-    checkpoint: Path = typer.Argument(..., help="IQL run folder (or its agent.json) written by `ptrl train-iql`."),
-    task: str = typer.Option(None, "--task", "-t", help="ptrl task name; default: the task it was trained for."),
-    episodes: int = typer.Option(10, "--episodes", "-n", help="Deterministic episodes to run."),
-    seed: int = typer.Option(0, help="Episode i is reset with seed + i."),
-    as_json: bool = typer.Option(False, "--json", help="Print the full result as one JSON line."),
+    checkpoint: Annotated[Path, typer.Argument(help="IQL run folder (or its agent.json) written by `ptrl train-iql`.")],
+    task: Annotated[
+        str, typer.Option("--task", "-t", help="ptrl task name; default: the task it was trained for.")
+    ] = None,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Deterministic episodes to run.")] = 10,
+    seed: Annotated[int, typer.Option(help="Episode i is reset with seed + i.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the full result as one JSON line.")] = False,
 ) -> None:
     """Run a trained policy in its environment: return, D4RL-normalised score, success rate."""
     from ptrl.rl.evaluate import evaluate
@@ -99,15 +169,20 @@ def evaluate_command(
     if task is None:
         raise ConfigError("the checkpoint records no task", file=checkpoint, field="--task", expected="a task name")
     if policy.augment_prev_reward:
-        raise ConfigError("this policy needs r̂_{t−1} online; evaluate it from Python with "
-                          "ptrl.rl.evaluate.evaluate(..., online_reward=RewardModelInLoop(model, H))",
-                          file=checkpoint, field="augment_prev_reward")
+        raise ConfigError(
+            "this policy needs r̂_{t−1} online; evaluate it from Python with "
+            "ptrl.rl.evaluate.evaluate(..., online_reward=RewardModelInLoop(model, H))",
+            file=checkpoint,
+            field="augment_prev_reward",
+        )
     res = evaluate(policy, task, episodes=episodes, seed=seed)
     if as_json:
         typer.echo(json.dumps(res))
         return
-    line = (f"{res['task']}: {episodes} episodes, return {res['return_mean']:.1f} ± {res['return_std']:.1f}, "
-            f"normalised {res['normalized_mean']:.1f} ± {res['normalized_std']:.1f}, length {res['length_mean']:.0f}")
+    line = (
+        f"{res['task']}: {episodes} episodes, return {res['return_mean']:.1f} ± {res['return_std']:.1f}, "
+        f"normalised {res['normalized_mean']:.1f} ± {res['normalized_std']:.1f}, length {res['length_mean']:.0f}"
+    )
     if res["success_rate"] is not None:
         line += f", success {100 * res['success_rate']:.0f}%"
     typer.echo(line)

@@ -13,7 +13,7 @@ def register(app: typer.Typer) -> None:
     @app.command("pebble")
     def pebble(
         out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Run folder (created; an existing one is resumed from its checkpoint).")] = None,
-        run_dir: Annotated[Optional[Path], typer.Option("--run-dir", hidden=True)] = None,
+        run_dir: Annotated[Optional[Path], opt.old("--run-dir")] = None,
         task: Annotated[str, typer.Option(help="ptrl task name (hopper for the backflip).")] = "hopper",
         teacher: Annotated[str, typer.Option(help="Scripted teacher spec (backflip, oracle, hopper-human, "
                                                   "stochastic:beta=1, ...) or 'human' for the labelling app.")] = "backflip",

@@ -1,8 +1,10 @@
 """`ptrl pipeline CONFIG`, `ptrl report RUN_DIR` and `ptrl demo`: the whole job, its report, the demo."""
+
 from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -19,12 +21,27 @@ def register(app: typer.Typer) -> None:
 
 
 def pipeline(
-    config: Path = typer.Argument(..., help="TOML file describing the job (see configs/*.toml and docs/pipeline.md)."),
-    out: Path = typer.Option(None, "--out", "-o", help="Run folder (default: runs/<config name>). Re-running "
-                                                        "with the same folder resumes: finished stages are skipped."),
-    set_: list[str] = typer.Option([], "--set", help="Override a config key, e.g. --set iql.steps=2000 "
-                                                     "--set 'seeds=[0,1]' (repeatable)."),
-    make_report: bool = typer.Option(True, "--report/--no-report", help="Write RUN_DIR/report.html at the end."),
+    config: Annotated[
+        Path, typer.Argument(help="TOML file describing the job (see configs/*.toml and docs/pipeline.md).")
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Run folder (default: runs/<config name>). Re-running "
+            "with the same folder resumes: finished stages are skipped.",
+        ),
+    ] = None,
+    set_: Annotated[
+        list[str],
+        typer.Option(
+            "--set", help="Override a config key, e.g. --set iql.steps=2000 --set 'seeds=[0,1]' (repeatable)."
+        ),
+    ] = [],
+    make_report: Annotated[
+        bool, typer.Option("--report/--no-report", help="Write RUN_DIR/report.html at the end.")
+    ] = True,
 ) -> None:
     """Run dataset → queries → teacher → reward model → relabel → IQL → evaluate for every method × seed.
 
@@ -40,12 +57,21 @@ def pipeline(
 
 
 def report(
-    run_dir: Path = typer.Argument(..., help="A folder written by `ptrl pipeline`, `ptrl demo` or `ptrl pebble`."),
-    out: Path = typer.Option(None, "--out", "-o", help="HTML file to write (default: RUN_DIR/report.html)."),
-    segments: int = typer.Option(None, help="How many highest- and lowest-return held-out segments get a "
-                                            "reward/weight figure and a video (default: the run's config)."),
-    video: bool = typer.Option(None, "--video/--no-video", help="Render segment videos (needs qpos/qvel in the "
-                                                                 "dataset and offscreen OpenGL)."),
+    run_dir: Annotated[Path, typer.Argument(help="A folder written by `ptrl pipeline`, `ptrl demo` or `ptrl pebble`.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="HTML file to write (default: RUN_DIR/report.html).")] = None,
+    segments: Annotated[
+        int,
+        typer.Option(
+            help="How many highest- and lowest-return held-out segments get a "
+            "reward/weight figure and a video (default: the run's config)."
+        ),
+    ] = None,
+    video: Annotated[
+        bool,
+        typer.Option(
+            "--video/--no-video", help="Render segment videos (needs qpos/qvel in the dataset and offscreen OpenGL)."
+        ),
+    ] = None,
 ) -> None:
     """Write the run's report. Pipeline runs: one self-contained HTML page (results table, learning
     curves, preference accuracy, the learned reward r̂_t with PT's importance weight w_t along chosen
@@ -57,7 +83,9 @@ def report(
     if is_pebble_run(run_dir):
         if out is not None or segments is not None:
             raise typer.BadParameter("--out and --segments are for pipeline runs; a PEBBLE report is RUN_DIR/report.md")
-        path = write_pebble_report(run_dir, video=True if video is None else video, log=lambda m: typer.echo(m, err=True))
+        path = write_pebble_report(
+            run_dir, video=True if video is None else video, log=lambda m: typer.echo(m, err=True)
+        )
         typer.echo(f"report: {path.resolve()}")
         return
     path = write_report(run_dir, out, segments=segments, video=video, log=lambda m: typer.echo(m, err=True))
@@ -65,9 +93,11 @@ def report(
 
 
 def demo(
-    out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="Run folder of the demo."),
-    config: Path = typer.Option(None, "--config", help="Demo config (default: configs/demo.toml of the checkout)."),
-    set_: list[str] = typer.Option([], "--set", help="Override a config key, e.g. --set iql.steps=5000."),
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder of the demo.")] = Path("runs/demo"),
+    config: Annotated[
+        Path, typer.Option("--config", help="Demo config (default: configs/demo.toml of the checkout).")
+    ] = None,
+    set_: Annotated[list[str], typer.Option("--set", help="Override a config key, e.g. --set iql.steps=5000.")] = [],
 ) -> None:
     """A small but real end-to-end job (about 15 minutes on 2 CPU cores): Hopper data, a human-like scripted
     teacher, PT, MR and NMR reward models, relabelling, a short IQL run each (and one on the task reward),
@@ -87,8 +117,10 @@ def _run(cfg, run_dir: Path, make_report: bool) -> None:
     result = run_pipeline(cfg, run_dir, log=lambda m: typer.echo(m, err=True))
     typer.echo("")
     typer.echo(result.table_markdown)
-    typer.echo(f"stages run: {len(result.ran)}, skipped (already done): {len(result.skipped)}; "
-               f"pipeline {time.perf_counter() - t0:.0f} s")
+    typer.echo(
+        f"stages run: {len(result.ran)}, skipped (already done): {len(result.skipped)}; "
+        f"pipeline {time.perf_counter() - t0:.0f} s"
+    )
     typer.echo(f"results: {(Path(run_dir) / 'results.md').resolve()}")
     if make_report:
         from ptrl.analysis.report import write_report

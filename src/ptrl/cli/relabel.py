@@ -1,9 +1,10 @@
 """`ptrl relabel`: give every transition of a dataset the reward a trained model assigns it."""
+
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import typer
 
@@ -16,30 +17,71 @@ def register(app: typer.Typer) -> None:
 
 
 def relabel_command(
-    checkpoint: Path = typer.Argument(..., help="Reward-model checkpoint folder (written by `ptrl train-reward`)."),
-    dataset_arg: Optional[Path] = typer.Argument(None, hidden=True, metavar="DATASET"),
-    dataset: Optional[Path] = typer.Option(None, "--dataset", "-d",
-                                           help="Dataset to relabel: .npz (ptrl), .hdf5 (D4RL layout) or a Minari folder."),
-    out: Path = typer.Option(..., "--out", "-o", help="Where to write: a .npy file holds the rewards alone "
-                                                      "(N,) in dataset order; a .npz file holds the whole "
-                                                      "dataset with its rewards replaced."),
-    window: int = typer.Option(None, help="Context length H of each transition's window (default: the "
-                                          "segment length the model was trained on, as the paper does)."),
-    mode: str = typer.Option("last", help="'last': r̂ of the transition itself (official default); "
-                                          "'mean': masked mean of r̂ over the window."),
-    diff: bool = typer.Option(False, "--diff/--no-diff", help="Subtract the same quantity for the window's "
-                                                              "first H−1 steps (the official use_diff)."),
-    domain: str = typer.Option(None, help="Also normalise for IQL, for this domain: "
-                                          "locomotion | antmaze | adroit | robomimic | maze2d "
-                                          "(or give --task to take the task's domain)."),
-    normalize: str = typer.Option(None, "--normalize", help="How to normalise when a domain or task is given: "
-                                                             "minmax (the default, docs/results.md) | official "
-                                                             "(the authors' per-domain code) | shifted | paper | none."),
-    task: str = typer.Option(None, help="Task name (e.g. hopper); sets the domain and episode limit."),
-    flatten: str = typer.Option("none", help="Row layout for .hdf5 datasets: none | d4rl-qlearning | "
-                                             "d4rl-qlearning-antmaze."),
-    cache: Path = typer.Option(None, help="Folder that caches relabelled rewards by (model, dataset, mode)."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    checkpoint: Annotated[
+        Path, typer.Argument(help="Reward-model checkpoint folder (written by `ptrl train-reward`).")
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            "-o",
+            help="Where to write: a .npy file holds the rewards alone "
+            "(N,) in dataset order; a .npz file holds the whole "
+            "dataset with its rewards replaced.",
+        ),
+    ],
+    dataset_arg: Annotated[Optional[Path], typer.Argument(hidden=True, metavar="DATASET")] = None,
+    dataset: Annotated[
+        Optional[Path],
+        typer.Option(
+            "--dataset", "-d", help="Dataset to relabel: .npz (ptrl), .hdf5 (D4RL layout) or a Minari folder."
+        ),
+    ] = None,
+    window: Annotated[
+        int,
+        typer.Option(
+            help="Context length H of each transition's window (default: the "
+            "segment length the model was trained on, as the paper does)."
+        ),
+    ] = None,
+    mode: Annotated[
+        str,
+        typer.Option(
+            help="'last': r̂ of the transition itself (official default); 'mean': masked mean of r̂ over the window."
+        ),
+    ] = "last",
+    diff: Annotated[
+        bool,
+        typer.Option(
+            "--diff/--no-diff",
+            help="Subtract the same quantity for the window's first H−1 steps (the official use_diff).",
+        ),
+    ] = False,
+    domain: Annotated[
+        str,
+        typer.Option(
+            help="Also normalise for IQL, for this domain: "
+            "locomotion | antmaze | adroit | robomimic | maze2d "
+            "(or give --task to take the task's domain)."
+        ),
+    ] = None,
+    normalize: Annotated[
+        str,
+        typer.Option(
+            "--normalize",
+            help="How to normalise when a domain or task is given: "
+            "minmax (the default, docs/results.md) | official "
+            "(the authors' per-domain code) | shifted | paper | none.",
+        ),
+    ] = None,
+    task: Annotated[str, typer.Option(help="Task name (e.g. hopper); sets the domain and episode limit.")] = None,
+    flatten: Annotated[
+        str, typer.Option(help="Row layout for .hdf5 datasets: none | d4rl-qlearning | d4rl-qlearning-antmaze.")
+    ] = "none",
+    cache: Annotated[
+        Path, typer.Option(help="Folder that caches relabelled rewards by (model, dataset, mode).")
+    ] = None,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
 ) -> None:
     """Relabel a dataset with the exact sliding-window semantics of the official code, fast.
 
@@ -58,12 +100,20 @@ def relabel_command(
     if dataset is None:
         raise typer.BadParameter("missing --dataset/-d")
     if out.suffix.lower() not in (".npy", ".npz"):
-        raise ConfigError("unsupported output type", field="--out", found=out.suffix or "(no suffix)",
-                          expected=".npy (rewards) or .npz (dataset)")
+        raise ConfigError(
+            "unsupported output type",
+            field="--out",
+            found=out.suffix or "(no suffix)",
+            expected=".npy (rewards) or .npz (dataset)",
+        )
     method = check_method(normalize or DEFAULT_METHOD, field="--normalize")
     if normalize is not None and domain is None and task is None:
-        raise ConfigError("--normalize needs the domain", field="--normalize", found=normalize,
-                          expected="--task NAME or --domain DOMAIN as well")
+        raise ConfigError(
+            "--normalize needs the domain",
+            field="--normalize",
+            found=normalize,
+            expected="--task NAME or --domain DOMAIN as well",
+        )
     max_steps = 1000
     if task is not None:
         spec = get_task(task)
@@ -82,12 +132,33 @@ def relabel_command(
         with atomic_path(out, suffix=".npy") as tmp:
             np.save(tmp, rewards.astype(np.float32))
     else:
-        meta = {**dict(ds.metadata), "relabelled_by": str(checkpoint), "relabel_mode": mode,
-                "relabel_diff": diff, "relabel_window": window, "normalised_for": domain,
-                "normalisation": method if domain is not None else None}
+        meta = {
+            **dict(ds.metadata),
+            "relabelled_by": str(checkpoint),
+            "relabel_mode": mode,
+            "relabel_diff": diff,
+            "relabel_window": window,
+            "normalised_for": domain,
+            "normalisation": method if domain is not None else None,
+        }
         save_npz(ds.with_rewards(rewards).replace(metadata=meta), out)
-    typer.echo(json.dumps({"out": str(out), "transitions": int(rewards.shape[0]), "window": window,
-                           "mode": mode, "diff": diff, "domain": domain,
-                           "normalisation": method if domain is not None else None,
-                           "reward": {"mean": float(rewards.mean()), "std": float(rewards.std()),
-                                      "min": float(rewards.min()), "max": float(rewards.max())}}, indent=2))
+    typer.echo(
+        json.dumps(
+            {
+                "out": str(out),
+                "transitions": int(rewards.shape[0]),
+                "window": window,
+                "mode": mode,
+                "diff": diff,
+                "domain": domain,
+                "normalisation": method if domain is not None else None,
+                "reward": {
+                    "mean": float(rewards.mean()),
+                    "std": float(rewards.std()),
+                    "min": float(rewards.min()),
+                    "max": float(rewards.max()),
+                },
+            },
+            indent=2,
+        )
+    )

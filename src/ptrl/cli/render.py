@@ -30,7 +30,7 @@ def segment(
     start: Annotated[int, typer.Option(help="First row of the segment.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output .mp4.")],
     segment_length: Annotated[int, typer.Option("--segment-length", help="Number of frames (rows).")] = 100,
-    length: Annotated[Optional[int], typer.Option("--length", hidden=True)] = None,
+    length: Annotated[Optional[int], opt.old("--length")] = None,
     task: Annotated[str, typer.Option(help="ptrl task whose model renders the state.")] = "hopper",
     size: Annotated[int, typer.Option(help="Width = height in pixels.")] = 480,
     fps: Annotated[int, typer.Option(help="Frames per second of the video.")] = 30,
@@ -49,7 +49,7 @@ def pair(
     start1: Annotated[int, typer.Option(help="First row of the right segment (σ¹).")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output .mp4.")],
     segment_length: Annotated[int, typer.Option("--segment-length", help="Frames per segment.")] = 100,
-    length: Annotated[Optional[int], typer.Option("--length", hidden=True)] = None,
+    length: Annotated[Optional[int], opt.old("--length")] = None,
     task: Annotated[str, typer.Option(help="ptrl task whose model renders the state.")] = "hopper",
     size: Annotated[int, typer.Option(help="Width = height of each half in pixels.")] = 480,
     labels: Annotated[Optional[str], typer.Option(help="Comma-separated labels burnt into the halves, e.g. 'A,B'.")] = "A,B",
@@ -68,7 +68,7 @@ def plot(
     start: Annotated[int, typer.Option(help="First row of the segment.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output .png.")],
     segment_length: Annotated[int, typer.Option("--segment-length", help="Number of rows.")] = 100,
-    length: Annotated[Optional[int], typer.Option("--length", hidden=True)] = None,
+    length: Annotated[Optional[int], opt.old("--length")] = None,
 ) -> None:
     """Plot a segment's observations and rewards over time (the fallback when no state is stored)."""
     from ptrl.envs.render import plot_segment_png
