@@ -28,11 +28,13 @@ import torch
 from tqdm import tqdm
 
 from ptrl.envs.make import episode_seed, make_env, mujoco_state
+from ptrl.envs.registry import get_task
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.io import atomic_path, write_json_atomic
 from ptrl.rl.buffer import ReplayBuffer
 from ptrl.rl.checkpoint import load_run_checkpoint, save_run_checkpoint
 from ptrl.rl.networks import EnsembleCritic, TanhGaussianPolicy
+from ptrl.rl.rollout import rollout
 
 
 @dataclasses.dataclass
@@ -306,25 +308,11 @@ def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str 
     return {**result, "buffer": buffer, "agent": agent}
 
 
-def evaluate_policy(agent: SAC | TanhGaussianPolicy, task: str, episodes: int = 5, seed: int = 0,
+def evaluate_policy(agent: SAC, task: str, episodes: int = 5, seed: int = 0,
                     deterministic: bool = True) -> tuple[float, float]:
-    """Mean and std of the return over `episodes` episodes (deterministic actions by default)."""
-    env = make_env(task)
-    actor = agent.actor if isinstance(agent, SAC) else agent
-    rets = []
-    for e in range(episodes):
-        obs, _ = env.reset(seed=episode_seed(seed, e))
-        done, ret = False, 0.0
-        while not done:
-            with torch.inference_mode():
-                a, _ = actor(torch.as_tensor(obs, dtype=torch.float32)[None], deterministic=deterministic,
-                             with_log_prob=False)
-            obs, r, term, trunc, _ = env.step(a[0].numpy())
-            ret += float(r)
-            done = term or trunc
-        rets.append(ret)
-    env.close()
-    return float(np.mean(rets)), float(np.std(rets))
+    """Mean and std of the return over `episodes` episodes of `ptrl.rl.rollout` (deterministic by default)."""
+    returns = rollout(agent, get_task(task), episodes, seed, deterministic=deterministic).episode_returns
+    return float(np.mean(returns)), float(np.std(returns))
 
 
 # ---------------------------------------------------------------------- checkpoint helpers

@@ -26,8 +26,15 @@ teacher `ptrl.label.teacher`, the run's report `ptrl.analysis.pebble_report`.
 """
 from ptrl.rl.pebble.config import PRESETS, SAMPLERS, PebbleConfig, pebble_preset, task_spec
 from ptrl.rl.pebble.loop import PebbleState, all_labels, reset_critic, run_pebble, sac_update
-from ptrl.rl.pebble.queries import (disagreement_scores, entropy_scores, preference_probs, sample_pairs,
-                                    select_queries, top_indices, valid_starts)
+from ptrl.rl.pebble.queries import (
+                                    disagreement_scores,
+                                    entropy_scores,
+                                    preference_probs,
+                                    sample_pairs,
+                                    select_queries,
+                                    top_indices,
+                                    valid_starts,
+)
 
 __all__ = ["PRESETS", "SAMPLERS", "PebbleConfig", "PebbleState", "all_labels", "disagreement_scores",
            "entropy_scores", "pebble_preset", "preference_probs", "reset_critic", "run_pebble", "sac_update",
