@@ -81,3 +81,21 @@ def test_prev_reward_policy_gets_r_hat_of_the_previous_step():
     assert [c[0] for c in model.calls[:4]] == [1, 2, 3, 3] and model.calls[3][1] == [[1, 2, 3]]
     with pytest.raises(ConfigError, match="needs an online reward model"):
         evaluate(Policy(), "hopper", episodes=1)
+
+
+def test_episode_steps_stops_at_the_end_or_the_cap():
+    """The shared episode loop: reset with the given seed, one Step per env step, stop at the end."""
+    from ptrl.envs.make import make_env
+    from ptrl.rl.rollout import episode_steps
+
+    env = make_env("hopper")
+    try:
+        steps = list(episode_steps(env, lambda obs: np.zeros(3, np.float32), reset_seed=3))
+        assert steps and (steps[-1].terminated or steps[-1].truncated)
+        assert not any(s.terminated or s.truncated for s in steps[:-1])
+        np.testing.assert_array_equal(steps[1].obs, steps[0].next_obs)
+        again = list(episode_steps(env, lambda obs: np.zeros(3, np.float32), reset_seed=3))
+        assert [s.reward for s in again] == [s.reward for s in steps]  # the reset seed decides the episode
+        assert len(list(episode_steps(env, lambda obs: np.zeros(3, np.float32), reset_seed=3, max_steps=5))) == 5
+    finally:
+        env.close()

@@ -33,6 +33,7 @@ import torch
 from ptrl.envs.make import make_env
 from ptrl.envs.registry import get_task
 from ptrl.errors import ConfigError
+from ptrl.rl.rollout import episode_steps
 
 
 class OnlineReward(Protocol):
@@ -129,25 +130,26 @@ def evaluate(policy: Any, task: Any, episodes: int = 10, seed: int = 0, *,
     try:
         env.action_space.seed(int(seed))
         for i in range(episodes):
-            obs, _ = env.reset(seed=int(seed) + i)
             if online_reward is not None:
                 online_reward.reset()
-            prev_r, total, success = 0.0, 0.0, False
-            for t in range(cap):
+            prev = [0.0]  # r̂ of the previous step, for a policy trained on s ⊕ r̂_{t−1}
+
+            def act(obs: Any) -> np.ndarray:
                 x = flatten_observation(obs, goal_conditioned)
                 if needs_prev:
-                    x = np.append(x, np.float32(prev_r))
+                    x = np.append(x, np.float32(prev[0]))
                 action = np.clip(np.asarray(act_fn(x), dtype=np.float32), -1.0, 1.0)
                 if online_reward is not None:
-                    prev_r = float(online_reward(x[:-1] if needs_prev else x, action))
-                obs, reward, terminated, truncated, info = env.step(action)
-                total += float(reward)
+                    prev[0] = float(online_reward(x[:-1] if needs_prev else x, action))
+                return action
+
+            total, success, t = 0.0, False, 0
+            for t, step in enumerate(episode_steps(env, act, int(seed) + i, cap)):
+                total += step.reward
                 for key in ("success", "is_success"):
-                    if key in info:
+                    if key in step.info:
                         reports_success = True
-                        success = success or bool(info[key])
-                if terminated or truncated:
-                    break
+                        success = success or bool(step.info[key])
             returns.append(total)
             lengths.append(t + 1)
             successes.append(success)
