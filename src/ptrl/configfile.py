@@ -85,7 +85,7 @@ def build_dataclass(cls: type, data: Any, prefix: str = "", file: str | Path | N
 
 
 def coerce(tp: Any, value: Any, key: str, file: str | Path | None = None) -> Any:
-    """`value` checked against the annotation `tp` (bool, int, float, str, list, dict, dataclass, X | None)."""
+    """`value` checked against the annotation `tp` (bool, int, float, str, list[...], dict, dataclass, X | None)."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
@@ -95,21 +95,14 @@ def coerce(tp: Any, value: Any, key: str, file: str | Path | None = None) -> Any
         return coerce(inner[0], value, key, file)
     if dataclasses.is_dataclass(tp):
         return build_dataclass(tp, value, key + ".", file)
-    if origin is list or origin is tuple:
-        if not isinstance(value, (list, tuple)):
+    if origin is list:
+        if not isinstance(value, list):
             raise ConfigError("wrong type", file=file, field=key, found=repr(value), expected="a list")
-        item_type = args[0] if args else Any
-        out = [coerce(item_type, v, f"{key}[{i}]", file) for i, v in enumerate(value)]
-        return tuple(out) if origin is tuple else out
+        return [coerce(args[0], v, f"{key}[{i}]", file) for i, v in enumerate(value)]
     if origin is dict:
         if not isinstance(value, Mapping):
             raise ConfigError("wrong type", file=file, field=key, found=repr(value), expected="a table")
         return dict(value)
-    if origin is typing.Literal:
-        if value not in args:
-            raise ConfigError("not one of the allowed values", file=file, field=key, found=repr(value),
-                              expected=" or ".join(repr(a) for a in args))
-        return value
     ok = {bool: lambda v: isinstance(v, bool),
           int: lambda v: isinstance(v, int) and not isinstance(v, bool),
           float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),

@@ -205,7 +205,7 @@ def reward_stage(config: PipelineConfig, stages: Stages, method: str, seed: int,
         model, train_config = _build_reward_model(config.reward.preset, method, ds, seed, model_over, train_over)
         if "progress" not in train_over:  # not part of the key: it changes nothing the stage produces
             train_config = train_config.replace(progress=progress)
-        result = _train(model, prefs, ds, train_config, folder / "train", seed, resume)
+        result = train_reward_model(model, prefs, ds, train_config, folder / "train", seed=seed, resume=resume)
         info: dict[str, Any] = {"checkpoint": str(Path(result.best_checkpoint).relative_to(stages.run_dir)),
                                 "metrics_csv": str((folder / "train" / "metrics.csv").relative_to(stages.run_dir)),
                                 "best_epoch": result.best_epoch, "steps": result.steps, "epochs": result.epochs,
@@ -252,10 +252,6 @@ def _build_reward_model(preset_name: str, method: str, ds: Any, seed: int, model
         raise ConfigError(f"bad model override ({exc})", field=f"reward.{method}.model",
                           found=sorted(model_over)) from None
     return model, train_config
-
-
-def _train(model: Any, prefs: Any, ds: Any, train_config: Any, out_dir: Path, seed: int, resume: bool) -> Any:
-    return train_reward_model(model, prefs, ds, train_config, out_dir, seed=seed, resume=resume)
 
 
 def relabel_stage(config: PipelineConfig, stages: Stages, method: str, seed: int, ref: DatasetRef,

@@ -18,10 +18,6 @@ from ptrl.rl.buffer import ReplayBuffer
 STATE_FILE, BUFFER_FILE = "state.pt", "buffer.npz"
 
 
-def has_checkpoint(folder: str | Path) -> bool:
-    return (Path(folder) / STATE_FILE).exists()
-
-
 def save_run_checkpoint(folder: str | Path, buffer: ReplayBuffer, state: dict[str, Any]) -> None:
     """Buffer first, then `state` (plus the buffer size) as state.pt, each written atomically."""
     folder = Path(folder)
