@@ -395,8 +395,10 @@ def test_human_app_serves_videos_of_the_buffer_segments(tmp_path):
     video = client.get(q["videos"][1])
     assert video.status_code == 200 and video.headers["content-type"] == "video/mp4"
     assert video.content[4:8] == b"ftyp" and len(video.content) > 1000
-    while q is not None:
-        client.post("/api/labels", json={"query_id": q["id"], "choice": "equal"})
+    while True:  # the loop closes the app once the last label is in, so stop asking after it
+        progress = client.post("/api/labels", json={"query_id": q["id"], "choice": "equal"}).json()["progress"]
+        if progress["project_done"] >= progress["project_total"]:
+            break
         q = client.get("/api/next").json()["query"]
     th.join(timeout=120)
     assert out["r"]["labels"] == 6
