@@ -18,7 +18,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 #: Lowest first. A package may import its own modules and those of any lower layer.
 LAYERS: list[set[str]] = [
     {"ptrl._version", "ptrl.errors"},
-    {"ptrl.io", "ptrl.precision", "ptrl.configfile"},
+    {"ptrl.io", "ptrl.precision", "ptrl.device", "ptrl.configfile"},
     {"ptrl.data", "ptrl.models", "ptrl.envs"},
     {"ptrl.teachers", "ptrl.checkpoint", "ptrl.layout"},
     {"ptrl.relabel"},

@@ -24,7 +24,7 @@ same normalisation as the training rewards). r̂_{−1} = 0 at every episode sta
 """
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -155,11 +155,16 @@ def evaluate(policy: Any, task: Any, episodes: int = 10, seed: int = 0, *,
             successes.append(success)
     finally:
         env.close()
+    return _summary(spec, returns, lengths, successes, reports_success)
+
+
+def _summary(spec: Any, returns: list[float], lengths: list[int], successes: list[bool],
+             reports_success: bool) -> dict[str, Any]:
     rets = np.asarray(returns, dtype=np.float64)
     norm = np.asarray([spec.normalized_score(r) for r in returns], dtype=np.float64)
     return {
         "task": spec.name,
-        "episodes": int(episodes),
+        "episodes": len(returns),
         "return_mean": float(rets.mean()),
         "return_std": float(rets.std()),
         "normalized_mean": float(norm.mean()),
@@ -171,3 +176,69 @@ def evaluate(policy: Any, task: Any, episodes: int = 10, seed: int = 0, *,
         "lengths": [int(n) for n in lengths],
         "successes": [bool(s) for s in successes] if reports_success else None,
     }
+
+
+def evaluate_batch(act: Callable[[np.ndarray], np.ndarray], task: Any, seeds: Sequence[int], episodes: int = 10, *,
+                   goal_conditioned: bool = False, max_episode_steps: int | None = None,
+                   max_envs: int = 128) -> list[dict[str, Any]]:
+    """`evaluate` for K policies at once: K × `episodes` environments stepped together.
+
+    `act` maps observations (K, n, ds) to actions (K, n, da): one batched forward per step for every
+    running episode (`BatchedIQL.act`). Policy k's episode i is reset with seed `seeds[k] + i` and
+    capped as in `evaluate`, so each returned dict is what `evaluate(policy_k, task, episodes,
+    seeds[k])` returns (deterministic policies; to float tolerance of the batched forward). At most
+    `max_envs` environments are open at a time. Policies on s ⊕ r̂_{t−1} are not supported here.
+    """
+    spec = get_task(task) if isinstance(task, str) else task
+    if episodes < 1:
+        raise ConfigError("need at least one episode", field="episodes", found=episodes)
+    jobs = [(k, i) for i in range(episodes) for k in range(len(seeds))]  # episode-major: every policy advances
+    cap = int(max_episode_steps or spec.max_episode_steps)
+    out: list[dict[int, tuple[float, int, bool, bool]]] = [{} for _ in seeds]
+    for start in range(0, len(jobs), max_envs):
+        chunk = jobs[start:start + max_envs]
+        for (k, i), episode in zip(chunk, _lockstep(act, spec, [(k, seeds[k] + i) for k, i in chunk], len(seeds),
+                                                     cap, goal_conditioned)):
+            out[k][i] = episode
+    results = []
+    for per_episode in out:
+        rows = [per_episode[i] for i in range(episodes)]
+        reports = any(r[3] for r in rows)
+        results.append(_summary(spec, [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows], reports))
+    return results
+
+
+def _lockstep(act: Callable[[np.ndarray], np.ndarray], spec: Any, jobs: list[tuple[int, int]], num_policies: int,
+              cap: int, goal_conditioned: bool) -> list[tuple[float, int, bool, bool]]:
+    """Run one episode per (policy, reset seed) job, all stepped together; (return, length, success, reports)."""
+    envs = [make_env(spec) for _ in jobs]
+    try:
+        obs = []
+        for env, (_k, seed) in zip(envs, jobs):
+            env.action_space.seed(int(seed))
+            obs.append(flatten_observation(env.reset(seed=int(seed))[0], goal_conditioned))
+        slot = {}  # job j → (policy k, column) in the (K, n, ds) observation block
+        per_policy = [0] * num_policies
+        for j, (k, _) in enumerate(jobs):
+            slot[j], per_policy[k] = (k, per_policy[k]), per_policy[k] + 1
+        block = np.zeros((num_policies, max(per_policy), obs[0].size), dtype=np.float32)
+        stats = [[0.0, 0, False, False] for _ in jobs]
+        alive = set(range(len(jobs)))
+        while alive:
+            for j in alive:
+                block[slot[j]] = obs[j]
+            actions = np.clip(np.asarray(act(block), dtype=np.float32), -1.0, 1.0)
+            for j in sorted(alive):
+                nxt, reward, terminated, truncated, info = envs[j].step(actions[slot[j]])
+                st = stats[j]
+                st[0], st[1] = st[0] + float(reward), st[1] + 1
+                for key in ("success", "is_success"):
+                    if key in info:
+                        st[3], st[2] = True, st[2] or bool(info[key])
+                obs[j] = flatten_observation(nxt, goal_conditioned)
+                if terminated or truncated or st[1] >= cap:
+                    alive.discard(j)
+    finally:
+        for env in envs:
+            env.close()
+    return [tuple(st) for st in stats]

@@ -1,7 +1,8 @@
 """Implicit Q-Learning (Kostrikov et al. 2021) as the Preference Transformer code runs it.
 
 In the CORL layout, one small module per part, read in this order: `config`, `data` (the dataset
-as a transition table), `networks`, `learner` (the update), `train` (the loop with checkpoints). Numerics follow the official IQL code that PT ships
+as a transition table), `networks`, `learner` (the update), `train` (the loop with checkpoints); `batched` and `train_batched`
+train K agents as one stacked network. Numerics follow the official IQL code that PT ships
 (`ikostrikov/implicit_q_learning`, `learner.py`, `critic.py`, `actor.py`, `policy.py`, `common.py`,
 `configs/*.py`; docs/fidelity.md lists where ptrl departs from it):
 
@@ -43,9 +44,12 @@ from ptrl.rl.iql.networks import (
     expectile_loss,
 )
 from ptrl.rl.iql.train import IQLResult, train_iql
+from ptrl.rl.iql.batched import BatchedIQL, BatchedTable
+from ptrl.rl.iql.train_batched import train_iql_batched
 
 __all__ = [
-    "AGENT_JSON", "AGENT_WEIGHTS", "CHECKPOINT_NAME", "FORMAT", "FlatAdam", "FlatParameters", "GaussianPolicy",
+    "AGENT_JSON", "AGENT_WEIGHTS", "BatchedIQL", "BatchedTable", "CHECKPOINT_NAME", "FORMAT", "FlatAdam", "FlatParameters", "GaussianPolicy",
     "IQL", "IQLConfig", "IQLCriticEnsemble", "IQLMLP", "IQLPolicy", "IQLResult", "TransitionTable", "cosine_lr",
-    "expectile_loss", "load_policy", "previous_rewards", "save_agent", "train_iql", "transition_table"
+    "expectile_loss", "load_policy", "previous_rewards", "save_agent", "train_iql", "train_iql_batched",
+    "transition_table"
 ]

@@ -38,15 +38,15 @@ class TransitionTable:
 
     def sample(self, batch_size: int, generator: torch.Generator) -> torch.Tensor:
         """Uniform with replacement, as the official `Dataset.sample` (np.random.randint)."""
-        idx = torch.randint(self.table.shape[0], (batch_size,), generator=generator)
-        return self.table.index_select(0, idx)  # (B, W)
+        idx = torch.randint(self.table.shape[0], (batch_size,), generator=generator)  # CPU generator: same draws on any device
+        return self.table.index_select(0, idx.to(self.table.device, non_blocking=True))  # (B, W)
 
     def __len__(self) -> int:
         return int(self.table.shape[0])
 
 
 def transition_table(dataset: EpisodeDataset, config: IQLConfig,
-                     feature_rewards: np.ndarray | None = None) -> TransitionTable:
+                     feature_rewards: np.ndarray | None = None, device: str | torch.device = "cpu") -> TransitionTable:
     """Build the IQL training table from an episode dataset whose rewards IQL should learn from.
 
     The rewards are taken wholesale from `dataset.rewards` (the pipeline passes relabelled,
@@ -54,7 +54,8 @@ def transition_table(dataset: EpisodeDataset, config: IQLConfig,
     episode; an episode's last row without a stored s' is dropped unless it is terminal (its s' is
     then never read, since mask = 0). With `config.goal_conditioned`, s ⊕ g and s' ⊕ g (g = goals[t]).
     With `config.augment_prev_reward`, (…) ⊕ r̂_{t−1} and
-    s' ⊕ r̂_t, where r̂ is `feature_rewards` (default: `dataset.rewards`).
+    s' ⊕ r̂_t, where r̂ is `feature_rewards` (default: `dataset.rewards`). The table lives on
+    `device` (the whole dataset resident on the GPU: 1M Hopper rows are ~120 MB).
     """
     n = len(dataset)
     obs = dataset.observations
@@ -88,7 +89,7 @@ def transition_table(dataset: EpisodeDataset, config: IQLConfig,
         obs = np.concatenate([obs, prev[:, None]], axis=1)
         next_obs = np.concatenate([next_obs, feat[:, None]], axis=1)
     cols = [obs[rows], actions[rows], rewards[rows, None], masks[rows, None], next_obs[rows]]
-    table = torch.from_numpy(np.ascontiguousarray(np.concatenate(cols, axis=1), dtype=np.float32))
+    table = torch.from_numpy(np.ascontiguousarray(np.concatenate(cols, axis=1), dtype=np.float32)).to(device)
     return TransitionTable(table=table, rows=rows, obs_dim=int(obs.shape[1]), act_dim=int(actions.shape[1]))
 
 

@@ -1,6 +1,7 @@
 """The IQL learner: networks, optimisers and one update; the policy it acts with; saving it."""
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -28,11 +29,13 @@ from ptrl.rl.iql.networks import (
 # ============================================================================ the learner
 class IQL:
     """Networks, optimisers and the update. `update(batch)` is one gradient step on all networks."""
-    def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, seed: int = 0, compile: bool = False) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, seed: int = 0, compile: bool = False,
+                 device: str | torch.device = "cpu") -> None:
         """`compile=True` runs the two loss functions through `torch.compile` (fuses the elementwise
         work; ~10 % fewer CPU-seconds per update here, after ~10 s (fp32) to ~1 min (bf16) of
         compilation). Same math. `config.precision` picks fp32 or bf16 GEMMs (module docstring);
-        `self.precision` is the one in use ("auto" resolved for this machine)."""
+        `self.precision` is the one in use ("auto" resolved for this machine). The networks are
+        initialised on the CPU from the seed (the same numbers on every device), then moved to `device`."""
         self.config, self.obs_dim, self.act_dim = config, int(obs_dim), int(act_dim)
         init = torch.Generator().manual_seed(int(seed))
         h = config.hidden_dims
@@ -42,6 +45,9 @@ class IQL:
         self.target_critic = IQLCriticEnsemble(obs_dim + act_dim, h, init).requires_grad_(False)
         self.target_critic.load_state_dict(self.critic.state_dict())  # same key → same init
         self.value = IQLMLP([obs_dim, *h, 1], init)
+        self.device = torch.device(device)
+        for net in (self.actor, self.critic, self.target_critic, self.value):
+            net.to(self.device)
         self._value = FlatParameters(self.value)
         self._critic = FlatParameters(self.critic)
         self._actor = FlatParameters(self.actor)
@@ -51,9 +57,9 @@ class IQL:
         self.actor_optimizer = FlatAdam([self._actor])
         self.dropout_generator = torch.Generator().manual_seed(int(seed) + 1) if config.dropout else None
         self.step = 0
-        self.precision = resolve_precision(config.precision)
+        self.precision = resolve_precision(config.precision, self.device)
         bf16 = self.precision == "bf16"
-        self._trained_precision = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
+        self._trained_precision = lambda: torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16)
         self._value_fn = torch.compile(self._value_loss) if compile else self._value_loss
         self._rest_fn = torch.compile(self._critic_actor_losses) if compile else self._critic_actor_losses
 
@@ -123,12 +129,14 @@ class IQL:
     @torch.no_grad()
     def act(self, observations: np.ndarray) -> np.ndarray:
         """Deterministic action (temperature 0: the tanh'd mean), clipped to [−1, 1] (evaluation.py)."""
-        x = torch.as_tensor(np.asarray(observations, dtype=np.float32))
-        a = self.actor(x.unsqueeze(0) if x.ndim == 1 else x).clamp_(-1.0, 1.0).numpy()
+        x = torch.as_tensor(np.asarray(observations, dtype=np.float32), device=self.device)
+        a = self.actor(x.unsqueeze(0) if x.ndim == 1 else x).clamp_(-1.0, 1.0).cpu().numpy()
         return a[0] if x.ndim == 1 else a
 
     def policy(self) -> IQLPolicy:
-        return IQLPolicy(self.actor, augment_prev_reward=self.config.augment_prev_reward,
+        """A CPU copy of the actor for one-observation-at-a-time environment steps (no device round trips)."""
+        actor = self.actor if self.device.type == "cpu" else copy.deepcopy(self.actor).cpu()
+        return IQLPolicy(actor, augment_prev_reward=self.config.augment_prev_reward,
                          goal_conditioned=self.config.goal_conditioned)
 
     # -------------------------------------------------------------- state
@@ -168,7 +176,7 @@ class IQLPolicy:
     @torch.no_grad()
     def __call__(self, observation: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(np.asarray(observation, dtype=np.float32)).unsqueeze(0)
-        return self.actor(x).clamp_(-1.0, 1.0)[0].numpy()
+        return self.actor(x).clamp_(-1.0, 1.0)[0].numpy()  # the actor is on the CPU (`policy()` moves it)
 
 
 # ============================================================================ saving the agent
@@ -176,7 +184,7 @@ def save_agent(path: str | Path, agent: IQL, extra: Mapping[str, Any] | None = N
     """Write the policy as `agent.safetensors` + `agent.json` in folder `path` (portable, no pickle)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().clone() for k, v in agent.actor.state_dict().items()}  # unshare the flat buffer
+    tensors = {k: v.detach().cpu().clone() for k, v in agent.actor.state_dict().items()}  # unshare the flat buffer
     with atomic_path(path / AGENT_WEIGHTS) as tmp:
         save_file(tensors, str(tmp))
     write_json_atomic(path / AGENT_JSON, {"format": FORMAT, "obs_dim": agent.obs_dim, "act_dim": agent.act_dim,

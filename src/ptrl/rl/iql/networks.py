@@ -40,7 +40,7 @@ class IQLMLP(nn.Module):
             if i + 1 < n or self.activate_final:
                 x = x.relu_()
                 if self.dropout and dropout_generator is not None:  # training only
-                    keep = torch.rand(x.shape, generator=dropout_generator) >= self.dropout
+                    keep = torch.rand(x.shape, generator=dropout_generator).to(x.device) >= self.dropout
                     x = x * keep / (1.0 - self.dropout)
         return x
 
@@ -118,8 +118,9 @@ class FlatParameters:
     def __init__(self, module: nn.Module, with_grad: bool = True) -> None:
         params = list(module.parameters())
         total = sum(p.numel() for p in params)
-        self.data = torch.empty(total)
-        self.grad = torch.zeros(total) if with_grad else None
+        device = params[0].device
+        self.data = torch.empty(total, device=device)
+        self.grad = torch.zeros(total, device=device) if with_grad else None
         offset = 0
         for p in params:
             k = p.numel()
@@ -144,7 +145,7 @@ class FlatAdam:
         self.flats, self.betas, self.eps = flats, betas, eps
         self.exp_avg = [torch.zeros_like(f.data) for f in flats]
         self.exp_avg_sq = [torch.zeros_like(f.data) for f in flats]
-        self.steps = [torch.zeros(()) for _ in flats]
+        self.steps = [torch.zeros((), device=f.data.device) for f in flats]  # fused Adam wants them beside the data
 
     def step(self, lr: float) -> None:
         params, grads = [f.data for f in self.flats], [f.grad for f in self.flats]

@@ -15,6 +15,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ptrl.data.episodes import EpisodeDataset
+from ptrl.device import resolve_device
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.io import atomic_path, write_json_atomic
 from ptrl.rl.evaluate import evaluate
@@ -53,6 +54,7 @@ def train_iql(
     progress: bool = True,
     stop_at: int | None = None,
     compile: bool = False,
+    device: str | torch.device = "cpu",
 ) -> IQLResult:
     """Train IQL on `dataset` (rewards used as they are) for `config.max_steps` updates.
 
@@ -66,7 +68,9 @@ def train_iql(
     state is augmented with (default `dataset.rewards`) and `online_reward` is a factory returning
     an `OnlineReward` for evaluation (see `ptrl.rl.evaluate`). `stop_at` ends this call early at that
     step (checkpointed, no final evaluation), for time-boxed sessions; calling again resumes.
-    `compile` passes through to `IQL` (torch.compile of the losses).
+    `compile` passes through to `IQL` (torch.compile of the losses). `device` ("cpu", "cuda[:N]" or
+    "auto", `ptrl.device`) holds the networks and the whole transition table; checkpoints load on any
+    device, and evaluation runs on a CPU copy of the actor.
     """
     log = logger or logging.getLogger("ptrl.iql")
     out = Path(out_dir)
@@ -74,8 +78,9 @@ def train_iql(
     if config.augment_prev_reward and task is not None and (eval_every or eval_episodes) and online_reward is None:
         raise ConfigError("the r̂_{t−1}-augmented policy needs an online reward model for evaluation",
                           field="online_reward", expected="a factory returning an OnlineReward (or task=None)")
-    data = transition_table(dataset, config, feature_rewards)
-    agent = IQL(data.obs_dim, data.act_dim, config, seed=seed, compile=compile)
+    device = resolve_device(device)
+    data = transition_table(dataset, config, feature_rewards, device=device)
+    agent = IQL(data.obs_dim, data.act_dim, config, seed=seed, compile=compile, device=device)
     sampler = torch.Generator().manual_seed(int(seed) + 2)
     fingerprint = dataset.fingerprint
     evaluations: list[dict[str, Any]] = []
@@ -93,28 +98,16 @@ def train_iql(
         for name in ("train.jsonl", "eval.jsonl", "eval.csv"):
             (out / name).unlink(missing_ok=True)
     log.info("IQL precision: %s%s", agent.precision, " (auto)" if config.precision == "auto" else "")
-    write_json_atomic(out / "config.json", {"iql": config.to_dict(), "precision_in_use": agent.precision,
-                                            "seed": seed, "dataset": dataset.source,
-                                            "dataset_fingerprint": fingerprint, "transitions": len(data),
-                                            "task": _task_name(task), "eval_every": eval_every,
-                                            "eval_episodes": eval_episodes})
+    write_json_atomic(out / "config.json", run_config(config, agent.precision, device, seed, dataset, len(data),
+                                                      task, eval_every, eval_episodes))
 
     def save_checkpoint() -> None:
-        state = {"format": FORMAT, "config": config.to_dict(), "seed": int(seed),
-                 "dataset_fingerprint": fingerprint, "agent": agent.state_dict(),
-                 "sampler": sampler.get_state(), "evaluations": evaluations}
-        with atomic_path(ckpt_path) as tmp:
-            torch.save(state, tmp)
+        write_checkpoint(ckpt_path, config, seed, fingerprint, agent, sampler, evaluations)
 
     def run_eval() -> dict[str, Any]:
-        res = evaluate(agent.policy(), task, episodes=eval_episodes, seed=int(seed) * 10_000 + agent.step,
+        res = evaluate(agent.policy(), task, episodes=eval_episodes, seed=eval_seed(seed, agent.step),
                        online_reward=online_reward() if online_reward is not None else None)
-        rec = {"step": agent.step, **{k: v for k, v in res.items() if not isinstance(v, list)}}
-        evaluations.append(rec)
-        _append_jsonl(out / "eval.jsonl", rec)
-        _append_csv(out / "eval.csv", rec)
-        log.info("IQL step %d: return %.1f ± %.1f, normalised %.1f", agent.step, res["return_mean"],
-                 res["return_std"], res["normalized_mean"])
+        record_evaluation(out, agent.step, res, evaluations, log)
         agent.actor.train()
         return res
 
@@ -157,6 +150,39 @@ def train_iql(
                                   "final_evaluation": final})
     return IQLResult(agent=agent, out_dir=out, steps=agent.step, evaluations=evaluations, final=final,
                      resumed_from=resumed_from)
+
+
+def eval_seed(seed: int, step: int) -> int:
+    """The reset seed of the first evaluation episode at `step` (episode i uses this + i)."""
+    return int(seed) * 10_000 + int(step)
+
+
+def run_config(config: IQLConfig, precision: str, device: Any, seed: int, dataset: EpisodeDataset,
+               transitions: int, task: Any, eval_every: int | None, eval_episodes: int,
+               **extra: Any) -> dict[str, Any]:
+    """What a run folder's config.json says about the run."""
+    return {"iql": config.to_dict(), "precision_in_use": precision, "device": str(device), "seed": seed,
+            "dataset": dataset.source, "dataset_fingerprint": dataset.fingerprint, "transitions": transitions,
+            "task": _task_name(task), "eval_every": eval_every, "eval_episodes": eval_episodes, **extra}
+
+
+def write_checkpoint(path: Path, config: IQLConfig, seed: int, fingerprint: str, agent: IQL,
+                     sampler: torch.Generator, evaluations: list[dict[str, Any]]) -> None:
+    """`checkpoint.pt`: everything a resumed run needs, written atomically (loads on any device)."""
+    state = {"format": FORMAT, "config": config.to_dict(), "seed": int(seed), "dataset_fingerprint": fingerprint,
+             "agent": agent.state_dict(), "sampler": sampler.get_state(), "evaluations": evaluations}
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def record_evaluation(out: Path, step: int, res: Mapping[str, Any], evaluations: list[dict[str, Any]],
+                      log: logging.Logger) -> None:
+    rec = {"step": step, **{k: v for k, v in res.items() if not isinstance(v, list)}}
+    evaluations.append(rec)
+    _append_jsonl(out / "eval.jsonl", rec)
+    _append_csv(out / "eval.csv", rec)
+    log.info("IQL step %d: return %.1f ± %.1f, normalised %.1f", step, res["return_mean"], res["return_std"],
+             res["normalized_mean"])
 
 
 def _task_name(task: Any) -> str | None:
