@@ -10,8 +10,16 @@ import torch
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.errors import ConfigError
 from ptrl.rl.evaluate import evaluate, evaluate_batch
-from ptrl.rl.iql import (IQL, BatchedIQL, BatchedTable, IQLConfig, load_policy, train_iql, train_iql_batched,
-                         transition_table)
+from ptrl.rl.iql import (
+    IQL,
+    BatchedIQL,
+    BatchedTable,
+    IQLConfig,
+    load_policy,
+    train_iql,
+    train_iql_batched,
+    transition_table,
+)
 
 TINY = dict(hidden_dims=(32, 32), batch_size=64)
 
@@ -82,22 +90,26 @@ def test_agent_round_trip_keeps_networks_and_adam_state():
     assert torch.equal(_flat(bat.agent(0)), _flat(IQL(base.obs_dim, base.act_dim, cfg, seed=1)))  # untouched
 
 
-def test_train_iql_batched_writes_what_train_iql_writes(tmp_path):
-    torch.set_num_threads(1)
+@pytest.mark.parametrize("groups", [1, 2])
+def test_train_iql_batched_writes_what_train_iql_writes(tmp_path, groups):
+    """One stacked group, or two groups stepped in parallel threads: each agent is its single run."""
+    torch.set_num_threads(2)
     ds = _dataset()
     cfg = IQLConfig(max_steps=40, **TINY)
-    rewards = _rewards(ds, 2)
-    outs = [tmp_path / "b0", tmp_path / "b1"]
-    batched = train_iql_batched(ds, cfg, seeds=[0, 3], out_dirs=outs, rewards=rewards, eval_every=None,
-                                progress=False, log_every=10)
-    for k, (seed, r) in enumerate(zip([0, 3], rewards)):
+    rewards = _rewards(ds, 3)
+    outs = [tmp_path / "b0", tmp_path / "b1", tmp_path / "b2"]
+    batched = train_iql_batched(ds, cfg, seeds=[0, 3, 4], out_dirs=outs, rewards=rewards, eval_every=None,
+                                progress=False, log_every=10, groups=groups)
+    assert torch.get_num_threads() == 2  # the groups' one-thread setting is undone
+    torch.set_num_threads(1)
+    for k, (seed, r) in enumerate(zip([0, 3, 4], rewards)):
         single = train_iql(ds.with_rewards(r), cfg, out_dir=tmp_path / f"s{k}", seed=seed, eval_every=None,
                            progress=False, log_every=10)
         assert (_flat(batched[k].agent) - _flat(single.agent)).abs().max().item() < 1e-4
         names = {p.name for p in (tmp_path / f"s{k}").iterdir()}
         assert names == {p.name for p in outs[k].iterdir()}
         b_cfg, s_cfg = (json.loads((d / "config.json").read_text()) for d in (outs[k], tmp_path / f"s{k}"))
-        assert b_cfg.pop("batched_with") == 2 and b_cfg == s_cfg
+        assert b_cfg.pop("batched_with") == 3 and b_cfg == s_cfg
         policy, meta = load_policy(outs[k])
         assert meta["step"] == 40 and meta["seed"] == seed
 
@@ -130,6 +142,9 @@ def test_batched_rejects_mismatched_arguments(tmp_path):
         train_iql_batched(ds, IQLConfig(**TINY), seeds=[0, 1], out_dirs=[tmp_path / "a"], progress=False)
     with pytest.raises(ConfigError, match="one folder"):
         train_iql_batched(ds, IQLConfig(**TINY), seeds=[0, 1], out_dirs=[tmp_path / "a"] * 2, progress=False)
+    with pytest.raises(ConfigError, match="groups must lie"):
+        train_iql_batched(ds, IQLConfig(**TINY), seeds=[0, 1], out_dirs=[tmp_path / "a", tmp_path / "b"],
+                          groups=3, progress=False)
     with pytest.raises(ConfigError, match="online reward"):
         train_iql_batched(ds, IQLConfig(augment_prev_reward=True, **TINY), seeds=[0], out_dirs=[tmp_path / "a"],
                           progress=False)
@@ -146,3 +161,18 @@ def test_evaluate_batch_matches_evaluate_per_policy():
         np.testing.assert_allclose(together[k]["returns"], alone["returns"], rtol=1e-4)
         assert together[k]["lengths"] == alone["lengths"]
         assert together[k]["normalized_mean"] == pytest.approx(alone["normalized_mean"], rel=1e-4)
+
+
+def test_evaluations_during_batched_training_match_the_single_runs(tmp_path):
+    torch.set_num_threads(1)
+    ds = _dataset(ds=11, da=3)
+    cfg = IQLConfig(max_steps=20, **TINY)
+    kw = dict(task="hopper", eval_every=10, eval_episodes=2, progress=False, log_every=10)
+    batched = train_iql_batched(ds, cfg, seeds=[1, 2], out_dirs=[tmp_path / "b1", tmp_path / "b2"], **kw)
+    for k, seed in enumerate([1, 2]):
+        single = train_iql(ds, cfg, out_dir=tmp_path / f"s{seed}", seed=seed, **kw)
+        assert [e["step"] for e in batched[k].evaluations] == [e["step"] for e in single.evaluations] == [10, 20]
+        for a, b in zip(batched[k].evaluations, single.evaluations):
+            assert a["length_mean"] == b["length_mean"]
+            assert a["return_mean"] == pytest.approx(b["return_mean"], rel=1e-3)
+        assert batched[k].final == batched[k].evaluations[-1]

@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from ptrl.cli import options as opt
 from ptrl.errors import ConfigError
 
 
@@ -101,6 +102,7 @@ def train_iql_command(
     no_resume: Annotated[
         bool, typer.Option("--no-resume", help="Start over even if the folder has a checkpoint.")
     ] = False,
+    device: Annotated[str, opt.device(" The whole dataset is kept on the device.")] = "auto",
 ) -> None:
     """Train IQL (official per-domain settings) on a dataset whose rewards are relabelled or true."""
     import numpy as np
@@ -141,6 +143,7 @@ def train_iql_command(
         eval_episodes=eval_episodes,
         resume=not no_resume,
         compile=compile,
+        device=device,
     )
     if result.final is not None:
         f = result.final
@@ -159,12 +162,15 @@ def evaluate_command(
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Deterministic episodes to run.")] = 10,
     seed: Annotated[int, typer.Option(help="Episode i is reset with seed + i.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print the full result as one JSON line.")] = False,
+    device: Annotated[
+        str, opt.device(" Default cpu: one observation per step is faster on the CPU than a GPU round trip.")
+    ] = "cpu",
 ) -> None:
     """Run a trained policy in its environment: return, D4RL-normalised score, success rate."""
     from ptrl.rl.evaluate import evaluate
     from ptrl.rl.iql import load_policy
 
-    policy, meta = load_policy(checkpoint)
+    policy, meta = load_policy(checkpoint, device=device)
     task = task or meta.get("task")
     if task is None:
         raise ConfigError("the checkpoint records no task", file=checkpoint, field="--task", expected="a task name")

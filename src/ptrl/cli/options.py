@@ -30,6 +30,11 @@ def num_queries(help: str) -> Any:  # noqa: A002
     return typer.Option("--num-queries", help=help)
 
 
+def device(default_note: str = "") -> Any:
+    """`Annotated[str, device()]`: where the command computes (`ptrl.device`)."""
+    return typer.Option("--device", help=f"auto (CUDA when present, else CPU), cpu, cuda or cuda:N.{default_note}")
+
+
 def old(name: str) -> Any:
     """A hidden option under a deprecated name (give it the default None); pass its value through `prefer`."""
     return typer.Option(name, hidden=True)

@@ -43,6 +43,7 @@ def register(app: typer.Typer) -> None:
         label_timeout: Annotated[float, typer.Option(help="Human teacher: seconds to wait for one batch.")] = 7 * 24 * 3600.0,
         video: Annotated[bool, typer.Option("--video/--no-video", help="Render the final policy into the report.")] = True,
         report_only: Annotated[bool, typer.Option(help="Only (re)write report.md of an existing run.")] = False,
+        device: Annotated[str, opt.device(" SAC and the reward models; the environment steps on the CPU.")] = "auto",
     ) -> None:
         """Train SAC with PEBBLE: entropy pre-training, then query → label → train PT → relabel the buffer.
 
@@ -70,7 +71,8 @@ def register(app: typer.Typer) -> None:
                                            reward_epochs=reward_epochs, criterion=criterion).items() if v is not None}
         if reward_model is not None and reward_model != "pt":
             overrides["model"] = {}
-        cfg = pebble_preset(preset, task=task, teacher=teacher, seed=seed, video=video, progress=True, **overrides)
+        cfg = pebble_preset(preset, task=task, teacher=teacher, seed=seed, video=video, progress=True, device=device,
+                            **overrides)
         human = None
         if teacher == "human":
             human = make_app_teacher(run_dir, task, criterion=criterion, db=db, host=host, port=port,

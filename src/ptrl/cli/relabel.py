@@ -82,6 +82,7 @@ def relabel_command(
         Path, typer.Option(help="Folder that caches relabelled rewards by (model, dataset, mode).")
     ] = None,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    device: Annotated[str, opt.device(" The fast exact path runs there too.")] = "auto",
 ) -> None:
     """Relabel a dataset with the exact sliding-window semantics of the official code, fast.
 
@@ -123,7 +124,7 @@ def relabel_command(
     ds = load_dataset(dataset, **kwargs)
     model = load_reward_model(checkpoint)
     window = window or window_from_checkpoint(checkpoint)
-    rewards = relabel(model, ds, window, mode=mode, diff=diff, cache_dir=cache, progress=progress)
+    rewards = relabel(model, ds, window, mode=mode, diff=diff, cache_dir=cache, progress=progress, device=device)
     if domain is not None:
         rewards = normalize_rewards(rewards, ds, domain, max_episode_steps=max_steps, method=method)
     if out.suffix.lower() == ".npy":

@@ -10,6 +10,7 @@ from typing import Annotated, Any
 
 import typer
 
+from ptrl.cli import options as opt
 from ptrl.configfile import parse_override
 from ptrl.errors import ConfigError
 
@@ -100,6 +101,7 @@ def train_reward(
     ] = [],
     resume: Annotated[bool, typer.Option("--resume/--no-resume", help="Continue an interrupted run in --out.")] = True,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Show a progress bar.")] = True,
+    device: Annotated[str, opt.device(" Every training pair is kept on the device.")] = "auto",
 ) -> None:
     """Train a reward model on labelled segment pairs and write self-describing checkpoints.
 
@@ -123,6 +125,7 @@ def train_reward(
         "validation": validation,
         "precision": precision,
         "num_threads": threads,
+        "device": device,
     }
     train_over.update({k: v for k, v in flags.items() if v is not None})
     if epochs is not None and max_steps is None:

@@ -19,6 +19,7 @@ import torch
 
 from ptrl.checkpoint import recorded_segment_length
 from ptrl.data.episodes import EpisodeDataset
+from ptrl.device import resolve_device
 from ptrl.errors import ConfigError, DataError
 from ptrl.models.base import RewardModel
 from ptrl.relabel.cache import RelabelCache, model_fingerprint
@@ -45,6 +46,7 @@ def relabel(
     threads: int | None = None,
     workers: int | None = None,
     progress: bool = False,
+    device: str | torch.device | None = None,
 ) -> np.ndarray:
     """Relabelled rewards (N,) float32 in dataset order.
 
@@ -62,6 +64,9 @@ def relabel(
     thread; no OpenMP barriers, so it degrades gracefully on a busy machine. None: as many workers as
     torch has threads (unless `threads` is given, then 1 worker with `threads` torch threads).
     progress: show a tqdm bar over the windows.
+    device: where the forward passes run ("cpu", "cuda[:N]", "auto"; None: the model's own device).
+    The model is copied there when it lives elsewhere; the result is the same array on any device
+    (to float tolerance).
     """
     if mode not in ("last", "mean"):
         raise ConfigError("unknown relabel mode", field="mode", found=mode, expected="'last' or 'mean'")
@@ -92,10 +97,15 @@ def relabel(
         hit = cache.get(model, dataset, **settings)
         if hit is not None:
             return hit
+    dev = next(model.parameters()).device if device is None else resolve_device(device)
+    if next(model.parameters()).device != dev:
+        model = copy.deepcopy(model).to(dev)
     was_training, old_threads = model.training, torch.get_num_threads()
     model.eval()
     if workers is None:
-        workers = old_threads if (threads is None and supports_fast(model)) else 1
+        workers = old_threads if (threads is None and supports_fast(model) and dev.type == "cpu") else 1
+    if dev.type != "cpu":
+        chunk = max(chunk, 8192)  # a GPU wants large chunks; the threads split CPU work only
     if threads is None and workers > 1:
         threads = 1  # parallel over chunks instead of inside each op
     if threads is not None:
@@ -112,15 +122,14 @@ def relabel(
 
 
 def _relabel(model, dataset, window, mode, diff, clip_actions, chunk, progress=False, workers=1) -> np.ndarray:
-    if any(p.device.type != "cpu" for p in model.parameters()):  # the paths below work on CPU arrays
-        model = copy.deepcopy(model).cpu().eval()
+    dev = next(model.parameters()).device
     acts = relabel_actions(dataset, clip_actions)
     if model.kind == "mr":
         out = np.empty(len(dataset), dtype=np.float32)
         for s in range(0, len(dataset), 65536):
-            o = torch.from_numpy(dataset.observations[s:s + 65536])[:, None]
-            a = torch.from_numpy(np.ascontiguousarray(acts[s:s + 65536]))[:, None]
-            out[s:s + 65536] = model(o, a, None, None).rewards[:, 0].float().numpy()
+            o = torch.from_numpy(dataset.observations[s:s + 65536])[:, None].to(dev)
+            a = torch.from_numpy(np.ascontiguousarray(acts[s:s + 65536]))[:, None].to(dev)
+            out[s:s + 65536] = model(o, a, None, None).rewards[:, 0].float().cpu().numpy()
         return out
     qi, qw = needed_pairs(dataset, window, mode, diff)
     if supports_fast(model):

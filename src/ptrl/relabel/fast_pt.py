@@ -68,6 +68,7 @@ class FastPT:
         if not supports_fast(model):
             raise ValueError("FastPT needs a one-layer PreferenceTransformer")
         self.model = model
+        self.device = next(model.parameters()).device  # the tables and every chunk live beside the weights
         self.H = int(window)
         cfg = model.config
         self.d, self.nh = cfg.embed_dim, cfg.n_head
@@ -172,6 +173,11 @@ class FastPT:
         runs that many chunks at once in threads (use with torch.set_num_threads(1)).
         """
         out = np.empty(qi.shape[0], dtype=np.float64)
+        dev = self.device
+        n = obs.shape[0]
+        ones = np.ones((n, 1), np.float32)
+        # every row's token inputs [x_s, 1, x_a, 1] once, where the tables are (the whole dataset on a GPU)
+        X = torch.from_numpy(np.concatenate([obs, ones, act, ones], 1).astype(np.float32, copy=False)).to(dev)
         full = (qi - qw + 1) == self.H
         jobs = []
         for sel, regular in ((np.flatnonzero(full), True), (np.flatnonzero(~full), False)):
@@ -182,7 +188,7 @@ class FastPT:
         def run(job: tuple[np.ndarray, bool]) -> None:
             idx, regular = job
             with torch.no_grad():  # grad mode is per thread
-                out[idx] = self._chunk(obs, act, qi[idx], qw[idx], regular)
+                out[idx] = self._chunk(X, obs.shape[1], act.shape[1], qi[idx], qw[idx], regular)
             bar.update(idx.shape[0])
 
         if workers <= 1:
@@ -194,22 +200,20 @@ class FastPT:
         bar.close()
         return out
 
-    def _chunk(self, obs: np.ndarray, act: np.ndarray, qi: np.ndarray, qw: np.ndarray, regular: bool) -> np.ndarray:
+    def _chunk(self, X_all: torch.Tensor, ds: int, da: int, qi: np.ndarray, qw: np.ndarray,
+               regular: bool) -> np.ndarray:
         H, d, nh, hd = self.H, self.d, self.nh, self.hd
-        ts, ta = self.ts, self.ta
+        ts, ta, dev = self.ts, self.ta, self.device
         lo = max(int(qi.min()) - H + 1, 0)
         hi = int(qi.max()) + 1
-        ds, da = obs.shape[1], act.shape[1]
-        X = torch.from_numpy(np.concatenate(
-            [obs[lo:hi], np.ones((hi - lo, 1), np.float32), act[lo:hi], np.ones((hi - lo, 1), np.float32)],
-            1).astype(np.float32, copy=False))  # (S, ds+1+da+1) = [x_s, 1, x_a, 1]
+        X = X_all[lo:hi]  # (S, ds+1+da+1) = [x_s, 1, x_a, 1]
         Xd = X.double()
         tab_s = self._scale_table(ts, Xd[:, :ds + 1])  # (S·H, 3)
         tab_a = self._scale_table(ta, Xd[:, ds + 1:])
-        i = torch.from_numpy(qi - lo)  # (B,) span-local query row
-        w = torch.from_numpy(qw - lo)  # (B,) span-local window start (≥ 0: qw ≥ qi.min() − H + 1 and qw ≥ 0)
+        i = torch.from_numpy(qi - lo).to(dev)  # (B,) span-local query row
+        w = torch.from_numpy(qw - lo).to(dev)  # (B,) span-local window start (≥ 0: qw ≥ qi.min() − H + 1, qw ≥ 0)
         B = i.shape[0]
-        o = torch.arange(H)
+        o = torch.arange(H, device=dev)
         k = i[:, None] - H + 1 + o  # (B, H) key rows of the band
         kc = k.clamp_min(0)
         n = i - w + 1  # (B,) query timestep
@@ -241,7 +245,7 @@ class FastPT:
         band = X.index_select(0, kc.view(-1)).view(B, H, -1)  # (B, H, ds+1+da+1)
         band_T = band.transpose(1, 2)  # (B, ds+1+da+1, H)
         qf_s, qf_a = self._split_query_features(qf, ds, da)  # (B, nh, ds+1+da+1) each, zero outside their type
-        z = torch.empty(B, nh, 2 * H)
+        z = torch.empty(B, nh, 2 * H, device=dev)
         for half, qf_t, sc in ((slice(0, H), qf_a, sc_a), (slice(H, 2 * H), qf_s, sc_s)):
             zt = torch.baddbmm(pos, qf_t, band_T)  # (B, nh, H) q·(KW x + Kb) + q·KV_p
             zt.mul_(sc[0][:, None, :]).addcmul_(sc[1][:, None, :], qkB)  # r0 r1 (…) + r1 q·kB
@@ -257,7 +261,7 @@ class FastPT:
         R = (alpha * torch.cat([sc_a[1], sc_s[1]], 1)[:, None, :]).sum(-1, keepdim=True)  # (B, nh, 1) Σ α r1
         hist = wa.add_(ws)  # (B, nh, H) weight per timestep (both tokens of a step)
         if not regular:
-            hist = torch.zeros(B, nh, H).scatter_add_(2, pi[:, None, :].expand(B, nh, H), hist)
+            hist = torch.zeros(B, nh, H, device=dev).scatter_add_(2, pi[:, None, :].expand(B, nh, H), hist)
         feats = torch.cat([A_a, A_s, hist, R], -1)  # (B, nh, F)
         attn = torch.addmm(self.out_const, feats.reshape(B, -1), self._out_matrix)  # (B, d)
         # ---- residual at the query token, then the rest of the block on that one token
@@ -266,12 +270,12 @@ class FastPT:
         hidden = torch.addmm(blk.mlp.fc.bias, blk.ln_2(h), blk.mlp.fc.weight.T)  # (B, 4d)
         hidden = torch.relu_(hidden) if isinstance(blk.mlp.act, nn.ReLU) else blk.mlp.act(hidden)
         h = torch.addmm(h, hidden, blk.mlp.proj.weight.T).add_(blk.mlp.proj.bias)  # residual + MLP
-        return _head_reward(self.model, self.model.ln_f(h)).double().numpy()
+        return _head_reward(self.model, self.model.ln_f(h)).double().cpu().numpy()
 
     @staticmethod
     def _split_query_features(qf: torch.Tensor, ds: int, da: int) -> tuple[torch.Tensor, torch.Tensor]:
         """State / action query features over the full [x_s, 1, x_a, 1] band, zero outside their type."""
-        qs = torch.zeros(qf.shape[:-1] + (ds + da + 2,))
+        qs = torch.zeros(qf.shape[:-1] + (ds + da + 2,), device=qf.device)
         qa = torch.zeros_like(qs)
         qs[..., :ds + 1] = qf[..., :ds + 1]
         qa[..., ds + 1:] = qf[..., ds + 1:ds + da + 2]

@@ -21,10 +21,11 @@ def window_rewards(model: RewardModel, windows: dict[str, np.ndarray], batch_siz
     B = windows["mask"].shape[0]
     for s in range(0, B, batch_size):
         sl = slice(s, s + batch_size)
-        mask = torch.from_numpy(windows["mask"][sl])
-        res = model(torch.from_numpy(windows["observations"][sl]), torch.from_numpy(windows["actions"][sl]),
-                    torch.from_numpy(windows["timesteps"][sl]), mask)
-        out.append((res.rewards.float() * mask).numpy())
+        dev = next(model.parameters()).device
+        mask = torch.from_numpy(windows["mask"][sl]).to(dev)
+        res = model(*(torch.from_numpy(windows[k][sl]).to(dev) for k in ("observations", "actions", "timesteps")),
+                    mask)
+        out.append((res.rewards.float() * mask).cpu().numpy())
     return np.concatenate(out, axis=0) if out else np.zeros((0, windows["mask"].shape[1]), np.float32)
 
 

@@ -31,6 +31,7 @@ def sequence_rewards(
 ) -> np.ndarray:
     """r̂ (M,) of pairs (qi, qw): step qi of the causal sequence starting at row qw (timestep 1)."""
     out = np.empty(qi.shape[0], dtype=np.float64)
+    dev = next(model.parameters()).device  # batches go where the model is
     starts, inv = np.unique(qw, return_inverse=True)
     lengths = np.zeros(starts.shape[0], dtype=np.int64)
     np.maximum.at(lengths, inv, qi - qw + 1)
@@ -45,18 +46,19 @@ def sequence_rewards(
         steps = starts[g][:, None] + np.arange(L)[None, :]  # (B, L) rows
         real = np.arange(L)[None, :] < lengths[g][:, None]
         rows = np.where(real, steps, 0)
-        o = torch.from_numpy(np.where(real[..., None], obs[rows], 0.0).astype(np.float32))
-        a = torch.from_numpy(np.where(real[..., None], act[rows], 0.0).astype(np.float32))
-        ts = torch.from_numpy(np.where(real, np.arange(1, L + 1)[None, :], 0).astype(np.int64))
+        o = torch.from_numpy(np.where(real[..., None], obs[rows], 0.0).astype(np.float32)).to(dev)
+        a = torch.from_numpy(np.where(real[..., None], act[rows], 0.0).astype(np.float32)).to(dev)
+        ts = torch.from_numpy(np.where(real, np.arange(1, L + 1)[None, :], 0).astype(np.int64)).to(dev)
         # the pairs of these starts: (batch slot, position)
         pidx = np.concatenate([pair_order[group_first[j]:group_end[j]] for j in g])
         slot = np.repeat(np.arange(g.shape[0]), group_end[g] - group_first[g])
         posn = qi[pidx] - qw[pidx]
+        slot_t, posn_t = torch.from_numpy(slot).to(dev), torch.from_numpy(posn).to(dev)
         if isinstance(model, PreferenceTransformer):
-            r = _pt_query_rewards(model, o, a, ts, torch.from_numpy(slot), torch.from_numpy(posn))
+            r = _pt_query_rewards(model, o, a, ts, slot_t, posn_t)
         else:
-            r = model(o, a, ts, None).rewards.float()[torch.from_numpy(slot), torch.from_numpy(posn)]
-        out[pidx] = r.double().numpy()
+            r = model(o, a, ts, None).rewards.float()[slot_t, posn_t]
+        out[pidx] = r.double().cpu().numpy()
     return out
 
 
@@ -85,7 +87,7 @@ def _pt_query_rewards(
     kk = k.view(B, 2 * L, nh, hd)[slot]  # (M, 2L, nh, hd)
     vv = v.view(B, 2 * L, nh, hd)[slot]
     scores = torch.einsum("mhk,mthk->mht", qq, kk) / hd ** 0.5  # (M, nh, 2L)
-    future = torch.arange(2 * L)[None, :] > tok[:, None]  # (M, 2L)
+    future = torch.arange(2 * L, device=tok.device)[None, :] > tok[:, None]  # (M, 2L)
     scores = torch.where(future[:, None, :], torch.full_like(scores, MASK_VALUE), scores)
     y = torch.einsum("mht,mthk->mhk", torch.softmax(scores, -1), vv).reshape(-1, d)
     hq = h[slot, tok] + blk.attn.proj(y)

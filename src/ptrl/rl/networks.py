@@ -92,7 +92,7 @@ class TanhGaussianPolicy(nn.Module):
             u = mean
         else:
             std = log_std.exp()
-            eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+            eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype).to(mean.device)  # CPU generator
             u = mean + std * eps
         a = torch.tanh(u)
         logp = None

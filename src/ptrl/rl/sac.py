@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ptrl.device import resolve_device
 from ptrl.envs.make import episode_seed, make_env, mujoco_state
 from ptrl.envs.registry import get_task
 from ptrl.errors import CheckpointError, ConfigError
@@ -68,15 +69,21 @@ class SAC:
     """The agent: policy, twin critics with targets, learned temperature α."""
     def __init__(self, obs_dim: int, act_dim: int, config: SACConfig | None = None, *,
                  action_low: np.ndarray | None = None, action_high: np.ndarray | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, device: str | torch.device = "cpu") -> None:
+        """Networks are initialised on the CPU (the same numbers everywhere), then moved to `device`;
+        the policy's noise comes from a CPU generator, so a GPU run draws the CPU run's noise."""
         self.config = cfg = config or SACConfig()
+        self.device = resolve_device(device)
         self.obs_dim, self.act_dim = obs_dim, act_dim
         torch.manual_seed(seed)  # parameter init only; sampling uses self.generator
         self.actor = TanhGaussianPolicy(obs_dim, act_dim, cfg.hidden, action_low, action_high,
                                         squash_eps=cfg.squash_eps)
         self.critic = EnsembleCritic(obs_dim, act_dim, cfg.hidden, cfg.num_critics)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.log_alpha = torch.nn.Parameter(torch.tensor(float(np.log(cfg.init_alpha))))
+        self.actor.to(self.device)
+        self.critic.to(self.device)
+        self.critic_target.to(self.device)
+        self.log_alpha = torch.nn.Parameter(torch.tensor(float(np.log(cfg.init_alpha)), device=self.device))
         self.target_entropy = float(-act_dim if cfg.target_entropy is None else cfg.target_entropy)
         self.optimizer = torch.optim.Adam(
             [*self.actor.parameters(), *self.critic.parameters(), self.log_alpha], lr=cfg.lr, foreach=True)
@@ -93,17 +100,18 @@ class SAC:
     @torch.inference_mode()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         """Action(s) for one observation (ds,) or a batch (B, ds)."""
-        x = torch.as_tensor(np.asarray(obs, np.float32))
+        x = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
         single = x.ndim == 1
         a, _ = self.actor(x.unsqueeze(0) if single else x, deterministic=deterministic, with_log_prob=False,
                           generator=self.generator)
-        a = a.numpy()
+        a = a.cpu().numpy()
         return a[0] if single else a
 
     # ------------------------------------------------------------------ learning
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         """One gradient step on obs (B, ds), act (B, da), rew (B,), next_obs (B, ds), done (B,)."""
         cfg = self.config
+        batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
         obs, act, rew, next_obs, done = batch["obs"], batch["act"], batch["rew"], batch["next_obs"], batch["done"]
         alpha = self.log_alpha.detach().exp()
         with torch.no_grad():
@@ -191,6 +199,7 @@ class SACRunConfig:
     stop_window: int = 10
     stop_at_cut: bool = False            # end training at the cut (medium-replay collection)
     progress: bool = True
+    device: str = "cpu"                  # auto | cpu | cuda[:N] (ptrl.device); checkpoints load on any
 
 
 _EVAL_HEADER = ("env_steps", "eval_return_mean", "eval_return_std")
@@ -215,7 +224,7 @@ def train_sac(cfg: SACRunConfig, sac_cfg: SACConfig | None = None, run_dir: str 
     act_dim = int(np.prod(env.action_space.shape))
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
     qpos0, qvel0 = mujoco_state(env)
-    agent = SAC(obs_dim, act_dim, sac_cfg, action_low=low, action_high=high, seed=cfg.seed)
+    agent = SAC(obs_dim, act_dim, sac_cfg, action_low=low, action_high=high, seed=cfg.seed, device=cfg.device)
     buffer = ReplayBuffer(obs_dim, act_dim, min(sac_cfg.buffer_size, cfg.total_steps),
                           nq=qpos0.size, nv=qvel0.size)
     rng = np.random.default_rng(cfg.seed)

@@ -17,6 +17,7 @@ from ptrl.checkpoint import save_reward_model
 from ptrl.data.episodes import EpisodeDataset
 from ptrl.data.preferences import PreferenceSet
 from ptrl.data.queries import segment_arrays
+from ptrl.device import resolve_device
 from ptrl.models import build_model
 from ptrl.relabel import relabel
 from ptrl.training.config import TrainConfig
@@ -34,14 +35,16 @@ class RewardEnsemble:
     different random orders (B-Pref); the reward is the ensemble mean."""
 
     def __init__(self, kind: str, model_config: Mapping[str, Any], obs_dim: int, act_dim: int, members: int,
-                 segment_length: int, *, seed: int, batch_size: int = 256) -> None:
+                 segment_length: int, *, seed: int, batch_size: int = 256,
+                 device: str | torch.device = "cpu") -> None:
         self.kind, self.segment_length, self.batch_size = kind, int(segment_length), int(batch_size)
         cfg = {**dict(model_config), "obs_dim": obs_dim, "act_dim": act_dim}
         if kind == "pt":
             cfg.setdefault("max_timestep", max(1000, self.segment_length))
         self.model_config = cfg
         self.train_config = TrainConfig.for_model(kind, batch_size=batch_size, progress=False)
-        self.models = [build_model(kind, cfg, generator=torch.Generator().manual_seed(seed * 1000 + e))
+        self.device = resolve_device(device)
+        self.models = [build_model(kind, cfg, generator=torch.Generator().manual_seed(seed * 1000 + e)).to(self.device)
                        for e in range(members)]
         for m in self.models:
             m.segment_length = self.segment_length
@@ -55,6 +58,7 @@ class RewardEnsemble:
         """`epochs` passes over all labelled pairs per member (warm start: the models keep what
         earlier stages taught them); returns the mean training loss / accuracy after training."""
         pairs, _ = make_pairs(dataset, prefs, clip_actions=self.train_config.clip_actions)
+        pairs = pairs.to(self.device)
         n = len(pairs)
         nb = batches_per_epoch(n, self.batch_size)
         out: list[dict[str, float]] = []
@@ -88,15 +92,16 @@ class RewardEnsemble:
     def online_reward(self, observations: np.ndarray, actions: np.ndarray) -> float:
         """Reward of the LAST step of an episode prefix (n, ds)/(n, da) with n ≤ H, as relabel
         computes it: the causal sequence of the window's real steps, timesteps 1..n, r̂ at step n."""
-        obs = torch.from_numpy(np.ascontiguousarray(observations, np.float32))[None]  # (1, n, ds)
-        act = torch.from_numpy(np.clip(actions, -_RELABEL_CLIP, _RELABEL_CLIP).astype(np.float32))[None]
+        dev = self.device
+        obs = torch.from_numpy(np.ascontiguousarray(observations, np.float32))[None].to(dev)  # (1, n, ds)
+        act = torch.from_numpy(np.clip(actions, -_RELABEL_CLIP, _RELABEL_CLIP).astype(np.float32))[None].to(dev)
         if self.kind == "mr":
             obs, act = obs[:, -1:], act[:, -1:]
             vals = [float(m(obs, act, None, None).rewards[0, -1]) for m in self.models]
         else:
             n = obs.shape[1]
-            ts = torch.arange(1, n + 1, dtype=torch.int64)[None]
-            mask = torch.ones(1, n)
+            ts = torch.arange(1, n + 1, dtype=torch.int64, device=dev)[None]
+            mask = torch.ones(1, n, device=dev)
             vals = [float(m(obs, act, ts, mask).rewards[0, -1]) for m in self.models]
         return float(np.mean(vals))
 
@@ -105,14 +110,15 @@ class RewardEnsemble:
         """(E, M) segment scores ℓ(σ) of every member (what the Bradley–Terry model compares)."""
         seg = segment_arrays(dataset, starts, self.segment_length)
         clip = self.train_config.clip_actions
-        obs = torch.from_numpy(np.ascontiguousarray(seg["observations"], np.float32))
-        act = torch.from_numpy(np.clip(seg["actions"], -clip, clip).astype(np.float32))
-        ts = torch.from_numpy(seg["timesteps"].astype(np.int64))
+        dev = self.device
+        obs = torch.from_numpy(np.ascontiguousarray(seg["observations"], np.float32)).to(dev)
+        act = torch.from_numpy(np.clip(seg["actions"], -clip, clip).astype(np.float32)).to(dev)
+        ts = torch.from_numpy(seg["timesteps"].astype(np.int64)).to(dev)
         out = np.empty((len(self.models), len(starts)))
         for e, m in enumerate(self.models):
             m.eval()
             for s in range(0, len(starts), batch):
-                out[e, s:s + batch] = m(obs[s:s + batch], act[s:s + batch], ts[s:s + batch], None).score.float().numpy()
+                out[e, s:s + batch] = m(obs[s:s + batch], act[s:s + batch], ts[s:s + batch], None).score.float().cpu().numpy()
         return out
 
     # -------------------------------------------------------------- state

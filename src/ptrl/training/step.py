@@ -36,7 +36,7 @@ class PairBatch(NamedTuple):
         return int(self.labels.shape[0])
 
     def index(self, idx: np.ndarray | torch.Tensor) -> PairBatch:
-        idx_t = torch.as_tensor(idx, dtype=torch.long)
+        idx_t = torch.as_tensor(idx, dtype=torch.long, device=self.labels.device)
         return PairBatch(*(t.index_select(0, idx_t) for t in self))
 
     def to(self, device: str | torch.device) -> PairBatch:
@@ -110,7 +110,8 @@ def pair_scores(model: torch.nn.Module, batch: PairBatch, *, precision: str = "f
         finally:
             model.set_precision("fp32")
     else:
-        ctx = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+        ctx = (torch.autocast(batch.labels.device.type, dtype=torch.bfloat16) if precision == "bf16"
+               else contextlib.nullcontext())
         with ctx:
             score = model(obs, act, ts, None).score  # (2B,)
     score = score.float()
@@ -125,7 +126,7 @@ def optimizer_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, bat
     """
     set_lr(optimizer, lr)
     optimizer.zero_grad(set_to_none=True)
-    if workers > 1 and len(batch) >= workers:
+    if workers > 1 and len(batch) >= workers and batch.labels.device.type == "cpu":  # threads split CPU work only
         loss, s0, s1 = _parallel_backward(model, batch, precision, workers)
     else:
         s0, s1 = pair_scores(model, batch, precision=precision)
@@ -198,7 +199,7 @@ def evaluate_pairs(model: torch.nn.Module, pairs: PairBatch, batch_size: int = 1
         s0s.append(s0)
         s1s.append(s1)
     model.train(was_training)
-    return preference_metrics(torch.cat(s0s).numpy(), torch.cat(s1s).numpy(), pairs.labels.numpy())
+    return preference_metrics(torch.cat(s0s).cpu().numpy(), torch.cat(s1s).cpu().numpy(), pairs.labels.cpu().numpy())
 
 
 def _dataset_fingerprint(dataset: Any) -> str | None:

@@ -32,6 +32,7 @@ from tqdm.auto import tqdm
 
 from ptrl._version import __version__
 from ptrl.checkpoint import load_training_state, save_reward_model, save_training_state
+from ptrl.device import resolve_device
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.io import write_json_atomic
 from ptrl.precision import resolve_precision
@@ -75,11 +76,12 @@ class RewardTrainer:
                  out_dir: str | Path, *, seed: int, logger: Callable[[dict[str, Any]], None] | None = None) -> None:
         if not isinstance(config, TrainConfig):
             raise ConfigError("config must be a TrainConfig", field="config", found=type(config).__name__)
-        self.model = model.to(config.device)
+        self.device = resolve_device(config.device)
+        self.model = model.to(self.device)
         self.prefs = prefs
         self.dataset = dataset
         self.config = config
-        self.precision = resolve_precision(config.precision, config.device)  # "auto" → this machine's fast one
+        self.precision = resolve_precision(config.precision, self.device)  # "auto" → this machine's fast one
         self.out_dir = Path(out_dir)
         self.seed = int(seed)
         self.logger = logger
@@ -88,8 +90,8 @@ class RewardTrainer:
         self.pairs, self.query_index = make_pairs(dataset, prefs, config.clip_actions)
         split_ss, shuffle_ss, torch_ss = np.random.SeedSequence(self.seed).spawn(3)
         self.train_idx, self.val_idx = split_indices(len(self.pairs), config, np.random.default_rng(split_ss))
-        self.train_pairs = self.pairs.index(self.train_idx).to(config.device)
-        self.val_pairs = self.pairs.index(self.val_idx).to(config.device)
+        self.train_pairs = self.pairs.index(self.train_idx).to(self.device)  # every pair resident on the device
+        self.val_pairs = self.pairs.index(self.val_idx).to(self.device)
         self.shuffle_rng = np.random.default_rng(shuffle_ss)
         self.torch_seed = int(torch_ss.generate_state(1, dtype=np.uint64)[0] % (2**63))
         self.num_batches = batches_per_epoch(len(self.train_pairs), config.batch_size)
@@ -224,6 +226,8 @@ class RewardTrainer:
             optimizer_state=self.optimizer.state_dict(),
             numpy_rng_state=self.shuffle_rng.bit_generator.state,
             torch_rng_state=torch.get_rng_state(),
+            # dropout masks on a GPU come from its own generator: saved so a resumed run repeats them
+            cuda_rng_state=torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None,
             ptrl_version=__version__,
         )
         save_training_state(self.state_path, payload)
@@ -245,6 +249,8 @@ class RewardTrainer:
         self.optimizer.load_state_dict(state["optimizer_state"])
         self.shuffle_rng.bit_generator.state = state["numpy_rng_state"]
         torch.set_rng_state(state["torch_rng_state"])
+        if self.device.type == "cuda" and state.get("cuda_rng_state") is not None:
+            torch.cuda.set_rng_state(state["cuda_rng_state"], self.device)
         st = self._fresh_state()
         for key in st:
             if key in state and not key.startswith("_"):

@@ -31,6 +31,7 @@ rounding. Default "fp32" (the official numerics); see BENCHMARKS.md for speed an
 `precision="auto"` is bf16 on CPUs with bf16 units (AMX / AVX512-BF16) and fp32 elsewhere, where
 emulated bf16 is ~12x slower than fp32 (`ptrl.precision`).
 """
+from ptrl.rl.iql.batched import BatchedIQL, BatchedTable, GroupedIQL
 from ptrl.rl.iql.config import AGENT_JSON, AGENT_WEIGHTS, CHECKPOINT_NAME, FORMAT, IQLConfig
 from ptrl.rl.iql.data import TransitionTable, previous_rewards, transition_table
 from ptrl.rl.iql.learner import IQL, IQLPolicy, load_policy, save_agent
@@ -44,11 +45,10 @@ from ptrl.rl.iql.networks import (
     expectile_loss,
 )
 from ptrl.rl.iql.train import IQLResult, train_iql
-from ptrl.rl.iql.batched import BatchedIQL, BatchedTable
 from ptrl.rl.iql.train_batched import train_iql_batched
 
 __all__ = [
-    "AGENT_JSON", "AGENT_WEIGHTS", "BatchedIQL", "BatchedTable", "CHECKPOINT_NAME", "FORMAT", "FlatAdam", "FlatParameters", "GaussianPolicy",
+    "AGENT_JSON", "AGENT_WEIGHTS", "BatchedIQL", "BatchedTable", "CHECKPOINT_NAME", "FORMAT", "FlatAdam", "FlatParameters", "GaussianPolicy", "GroupedIQL",
     "IQL", "IQLConfig", "IQLCriticEnsemble", "IQLMLP", "IQLPolicy", "IQLResult", "TransitionTable", "cosine_lr",
     "expectile_loss", "load_policy", "previous_rewards", "save_agent", "train_iql", "train_iql_batched",
     "transition_table"

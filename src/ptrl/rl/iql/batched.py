@@ -13,6 +13,7 @@ Shapes: K agents, E = 2 twin critics, B batch, ds/da observation/action widths.
 """
 from __future__ import annotations
 
+import concurrent.futures as cf
 import math
 from collections.abc import Callable, Sequence
 
@@ -301,3 +302,89 @@ class BatchedIQL:
                     _exchange(big_net, buf_big, small_net, buf_small, k, into_stack)
                 for t_big, t_small in zip(big.steps, small.steps):  # the Adam step count all agents share
                     (t_big if into_stack else t_small).copy_(t_small if into_stack else t_big)
+
+
+# ============================================================================ groups of stacked agents
+class GroupedIQL:
+    """K agents as G `BatchedIQL` groups, each group stepped by its own thread.
+
+    On a CPU, agent-parallel work (one group per core, one torch thread each) keeps every core in
+    large GEMMs, where one group with intra-op threads splits each op and waits on the slowest half
+    (BENCHMARKS.md, "K IQL agents in one update"). On a GPU one group (G = 1) is best: one launch per
+    layer for all K agents. Agent i is agent j of group g; groups are contiguous slices of `seeds`.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, seeds: Sequence[int],
+                 device: str | torch.device = "cpu", groups: int | None = None) -> None:
+        device = torch.device(device)
+        k = len(seeds)
+        g = groups or (min(k, torch.get_num_threads()) if device.type == "cpu" else 1)
+        if not 1 <= g <= max(k, 1):
+            raise ConfigError("groups must lie between 1 and the number of agents", field="groups", found=g,
+                              expected=f"1 … {k}")
+        bounds = [round(i * k / g) for i in range(g + 1)]
+        self.groups = [BatchedIQL(obs_dim, act_dim, config, seeds[a:b], device=device)
+                       for a, b in zip(bounds[:-1], bounds[1:])]
+        self.slots = [(gi, j) for gi, grp in enumerate(self.groups) for j in range(grp.k)]
+        self.bounds = bounds
+        self.config, self.seeds, self.device = config, [int(s) for s in seeds], device
+        self._pool = cf.ThreadPoolExecutor(max_workers=g) if g > 1 else None
+
+    @property
+    def step(self) -> int:
+        return self.groups[0].step
+
+    @step.setter
+    def step(self, value: int) -> None:
+        for grp in self.groups:
+            grp.step = int(value)
+
+    @property
+    def precision(self) -> str:
+        return self.groups[0].precision
+
+    @property
+    def dropout_generators(self) -> list[torch.Generator] | None:
+        gens = [grp.dropout_generators for grp in self.groups]
+        return None if gens[0] is None else [x for grp in gens for x in grp]
+
+    def split(self, items: Sequence) -> list[list]:
+        """Per-agent items (samplers, rewards) cut into the groups' slices."""
+        return [list(items[a:b]) for a, b in zip(self.bounds[:-1], self.bounds[1:])]
+
+    def run(self, tables: Sequence[BatchedTable], samplers: Sequence[Sequence[torch.Generator]], steps: int,
+            batch_size: int, metrics: bool = False) -> list[dict[str, float]]:
+        """`steps` updates of every group (in parallel on a CPU); per-agent metrics of the last one if asked."""
+        def work(gi: int) -> list[dict[str, float]]:
+            grp, out = self.groups[gi], []
+            for s in range(steps):
+                out = grp.update(tables[gi].sample(batch_size, samplers[gi]), metrics=metrics and s == steps - 1)
+            return out
+
+        if self._pool is None:
+            return work(0)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(max(1, threads // len(self.groups)))  # the groups are the parallelism
+        try:
+            return [m for part in self._pool.map(work, range(len(self.groups))) for m in part]
+        finally:
+            torch.set_num_threads(threads)
+
+    def act(self, observations: np.ndarray) -> np.ndarray:
+        """Deterministic actions (K, n, da) for observations (K, n, ds), group by group."""
+        return np.concatenate([grp.act(observations[a:b]) for grp, a, b in
+                               zip(self.groups, self.bounds[:-1], self.bounds[1:])])
+
+    def agent(self, i: int) -> IQL:
+        gi, j = self.slots[i]
+        return self.groups[gi].agent(j)
+
+    def load_agent(self, i: int, single: IQL) -> None:
+        gi, j = self.slots[i]
+        self.groups[gi].load_agent(j, single)
+        if single.dropout_generator is not None:
+            self.groups[gi].dropout_generators[j].set_state(single.dropout_generator.get_state())
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()

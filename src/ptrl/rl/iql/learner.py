@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from ptrl.device import resolve_device
 from ptrl.errors import CheckpointError
 from ptrl.io import atomic_path, write_json_atomic
 from ptrl.precision import resolve_precision
@@ -170,13 +171,14 @@ class IQLPolicy:
     def __init__(self, actor: GaussianPolicy, augment_prev_reward: bool = False,
                  goal_conditioned: bool = False) -> None:
         self.actor = actor.eval()
+        self.device = next(actor.parameters()).device
         self.augment_prev_reward = augment_prev_reward
         self.goal_conditioned = goal_conditioned
 
     @torch.no_grad()
     def __call__(self, observation: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(observation, dtype=np.float32)).unsqueeze(0)
-        return self.actor(x).clamp_(-1.0, 1.0)[0].numpy()  # the actor is on the CPU (`policy()` moves it)
+        x = torch.as_tensor(np.asarray(observation, dtype=np.float32), device=self.device).unsqueeze(0)
+        return self.actor(x).clamp_(-1.0, 1.0)[0].cpu().numpy()
 
 
 # ============================================================================ saving the agent
@@ -193,8 +195,8 @@ def save_agent(path: str | Path, agent: IQL, extra: Mapping[str, Any] | None = N
     return path
 
 
-def load_policy(path: str | Path) -> tuple[IQLPolicy, dict[str, Any]]:
-    """Load a saved IQL policy from a run folder (or its `agent.json`); returns (policy, metadata)."""
+def load_policy(path: str | Path, device: str | torch.device = "cpu") -> tuple[IQLPolicy, dict[str, Any]]:
+    """Load a saved IQL policy from a run folder (or its `agent.json`) onto `device`; (policy, metadata)."""
     path = Path(path)
     folder = path.parent if path.name in (AGENT_JSON, AGENT_WEIGHTS) else path
     meta_file, weights_file = folder / AGENT_JSON, folder / AGENT_WEIGHTS
@@ -213,7 +215,7 @@ def load_policy(path: str | Path) -> tuple[IQLPolicy, dict[str, Any]]:
         actor.load_state_dict(load_file(str(weights_file)))
     except RuntimeError as exc:
         raise CheckpointError(f"weights do not fit the saved config ({exc})", file=weights_file) from exc
-    return IQLPolicy(actor, augment_prev_reward=config.augment_prev_reward,
+    return IQLPolicy(actor.to(resolve_device(device)), augment_prev_reward=config.augment_prev_reward,
                      goal_conditioned=config.goal_conditioned), meta
 
 

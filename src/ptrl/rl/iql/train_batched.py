@@ -1,4 +1,4 @@
-"""`train_iql_batched`: K IQL agents on one dataset trained as one stacked network (`BatchedIQL`).
+"""`train_iql_batched`: K IQL agents on one dataset trained as stacked networks (`GroupedIQL`).
 
 Each agent k writes into `out_dirs[k]` exactly the files `train_iql(..., seed=seeds[k])` writes
 (config.json, train.jsonl, eval.jsonl/csv, checkpoint.pt, agent.safetensors/json), in the same
@@ -22,12 +22,21 @@ from ptrl.device import resolve_device
 from ptrl.errors import ConfigError
 from ptrl.io import write_json_atomic
 from ptrl.rl.evaluate import evaluate_batch
-from ptrl.rl.iql.batched import BatchedIQL, BatchedTable
+from ptrl.rl.iql.batched import BatchedTable, GroupedIQL
 from ptrl.rl.iql.config import CHECKPOINT_NAME, IQLConfig
 from ptrl.rl.iql.data import transition_table
 from ptrl.rl.iql.learner import IQL, save_agent
-from ptrl.rl.iql.train import (IQLResult, _append_jsonl, _load_checkpoint, _task_name, _truncate_logs, eval_seed,
-                               record_evaluation, run_config, write_checkpoint)
+from ptrl.rl.iql.train import (
+    IQLResult,
+    _append_jsonl,
+    _load_checkpoint,
+    _task_name,
+    _truncate_logs,
+    eval_seed,
+    record_evaluation,
+    run_config,
+    write_checkpoint,
+)
 
 __all__ = ["train_iql_batched"]
 
@@ -49,6 +58,7 @@ def train_iql_batched(
     progress: bool = True,
     stop_at: int | None = None,
     device: str | torch.device = "cpu",
+    groups: int | None = None,
 ) -> list[IQLResult]:
     """Train K = len(seeds) IQL agents at once; agent k = `train_iql(dataset with rewards[k], config,
     seed=seeds[k], out_dir=out_dirs[k], ...)` to float tolerance.
@@ -57,7 +67,9 @@ def train_iql_batched(
     uses `dataset.rewards`): seeds × reward sources on one dataset. Evaluations of the K policies
     run together (`evaluate_batch`: one batched forward per step). Each agent resumes from its own
     checkpoint; agents left at different steps by an interruption are first brought level.
-    Not for `augment_prev_reward` policies (their evaluation needs one online reward model each).
+    `groups` splits the agents into that many stacked groups stepped in parallel threads (default:
+    one per torch thread on a CPU, one on a GPU; `GroupedIQL`). Not for `augment_prev_reward`
+    policies (their evaluation needs one online reward model each).
     """
     seeds = [int(s) for s in seeds]
     outs = [Path(p) for p in out_dirs]
@@ -74,7 +86,7 @@ def train_iql_batched(
                      (rewards or [None] * k)]
     datasets = [dataset.with_rewards(r) for r in reward_arrays]
     opts = dict(task=task, eval_every=eval_every, eval_episodes=eval_episodes, logger=logger, resume=resume,
-                checkpoint_every=checkpoint_every, log_every=log_every, progress=progress)
+                checkpoint_every=checkpoint_every, log_every=log_every, progress=progress, groups=groups)
     steps = [_saved_step(outs[i], config, datasets[i], seeds[i]) if resume else 0 for i in range(k)]
     end = config.max_steps if stop_at is None else min(int(stop_at), config.max_steps)
     while len(set(steps)) > 1 and min(steps) < end:  # bring agents left behind by an interruption level
@@ -94,40 +106,51 @@ def _saved_step(out: Path, config: IQLConfig, dataset: EpisodeDataset, seed: int
 def _train(dataset: EpisodeDataset, config: IQLConfig, seeds: list[int], outs: list[Path],
            reward_arrays: list[np.ndarray], *, task: Any, eval_every: int | None, eval_episodes: int,
            logger: logging.Logger | None, resume: bool, checkpoint_every: int, log_every: int, progress: bool,
-           stop_at: int | None, device: str | torch.device) -> list[IQLResult]:
+           stop_at: int | None, device: str | torch.device, groups: int | None) -> list[IQLResult]:
     """The loop for agents that all stand at the same step."""
     log = logger or logging.getLogger("ptrl.iql")
     device = resolve_device(device)
     base = transition_table(dataset, config, device=device)
-    rows = torch.from_numpy(base.rows)
-    table = BatchedTable(base.table, torch.stack([torch.from_numpy(r)[rows] for r in reward_arrays]).to(device),
-                         base.obs_dim, base.act_dim)
-    agents = _Agents(dataset, config, seeds, outs, reward_arrays, base.obs_dim, base.act_dim, device, resume, log)
-    for i, out in enumerate(outs):
-        _write_config(out, config, agents, i, len(table), task, eval_every, eval_episodes)
+    agents = _Agents(dataset, config, seeds, outs, reward_arrays, base.obs_dim, base.act_dim, device, resume, log,
+                     groups)
     bat = agents.batched
+    rows = torch.from_numpy(base.rows)
+    tables = [BatchedTable(base.table, torch.stack([torch.from_numpy(r)[rows] for r in part]).to(device),
+                           base.obs_dim, base.act_dim) for part in bat.split(reward_arrays)]
+    samplers = bat.split(agents.samplers)
+    for i, out in enumerate(outs):
+        _write_config(out, config, agents, i, len(base), task, eval_every, eval_episodes)
     bar = tqdm(total=config.max_steps, initial=bat.step, desc=f"IQL ×{len(seeds)}", unit="step",
                dynamic_ncols=True) if progress else None
     t0, s0 = time.perf_counter(), bat.step
     end = config.max_steps if stop_at is None else min(int(stop_at), config.max_steps)
-    while bat.step < end:
-        want = (bat.step + 1) % log_every == 0
-        metrics = bat.update(table.sample(config.batch_size, agents.samplers), metrics=want)
-        if want:
-            rate = (bat.step - s0) / max(time.perf_counter() - t0, 1e-9)
-            for out, m in zip(outs, metrics):
-                _append_jsonl(out / "train.jsonl", {"step": bat.step, **m, "updates_per_s": rate})
+    evaluating = task is not None and bool(eval_every)
+    try:
+        while bat.step < end:
+            periods = [log_every, checkpoint_every, _BAR_EVERY] + ([eval_every] if evaluating else [])
+            target = min([end] + [(bat.step // p + 1) * p for p in periods])  # the next step something happens
+            want = target % log_every == 0
+            metrics = bat.run(tables, samplers, target - bat.step, config.batch_size, metrics=want)
+            if want:
+                rate = (bat.step - s0) / max(time.perf_counter() - t0, 1e-9)
+                for out, m in zip(outs, metrics):
+                    _append_jsonl(out / "train.jsonl", {"step": bat.step, **m, "updates_per_s": rate})
+            if bar is not None:
+                bar.update(bat.step - bar.n)
+            done = bat.step >= config.max_steps
+            if evaluating and bat.step % eval_every == 0 and not done:
+                agents.evaluate(task, eval_episodes)
+                agents.save()
+            elif bat.step % checkpoint_every == 0 or done or bat.step == end:
+                agents.save()
+        return agents.finish(task, eval_episodes)
+    finally:
+        bat.close()
         if bar is not None:
-            bar.update(1)
-        done = bat.step >= config.max_steps
-        if task is not None and eval_every and bat.step % eval_every == 0 and not done:
-            agents.evaluate(task, eval_episodes)
-            agents.save()
-        elif bat.step % checkpoint_every == 0 or done or bat.step == end:
-            agents.save()
-    if bar is not None:
-        bar.close()
-    return agents.finish(task, eval_episodes)
+            bar.close()
+
+
+_BAR_EVERY = 100  # steps between progress-bar updates (the groups run this many between syncs at most)
 
 
 def _write_config(out: Path, config: IQLConfig, agents: _Agents, i: int, transitions: int, task: Any,
@@ -139,14 +162,14 @@ def _write_config(out: Path, config: IQLConfig, agents: _Agents, i: int, transit
 
 
 class _Agents:
-    """The K agents' per-run state around one `BatchedIQL`: samplers, evaluations, files."""
+    """The K agents' per-run state around their `GroupedIQL`: samplers, evaluations, files."""
 
     def __init__(self, dataset: EpisodeDataset, config: IQLConfig, seeds: list[int], outs: list[Path],
                  reward_arrays: list[np.ndarray], obs_dim: int, act_dim: int, device: torch.device, resume: bool,
-                 log: logging.Logger) -> None:
+                 log: logging.Logger, groups: int | None) -> None:
         self.config, self.seeds, self.outs, self.log = config, seeds, outs, log
         self.datasets = [dataset.with_rewards(r) for r in reward_arrays]
-        self.batched = BatchedIQL(obs_dim, act_dim, config, seeds, device=device)
+        self.batched = GroupedIQL(obs_dim, act_dim, config, seeds, device=device, groups=groups)
         self.samplers = [torch.Generator().manual_seed(s + 2) for s in seeds]  # as train_iql's sampler
         self.evaluations: list[list[dict[str, Any]]] = [[] for _ in seeds]
         self.resumed_from = 0
@@ -158,8 +181,6 @@ class _Agents:
                 single = IQL(obs_dim, act_dim, config, seed=seeds[i])
                 single.load_state_dict(state["agent"])
                 self.batched.load_agent(i, single)
-                if self.batched.dropout_generators is not None and single.dropout_generator is not None:
-                    self.batched.dropout_generators[i].set_state(single.dropout_generator.get_state())
                 self.samplers[i].set_state(state["sampler"])
                 self.evaluations[i] = list(state["evaluations"])
                 self.batched.step = self.resumed_from = single.step

@@ -53,6 +53,7 @@ class PebbleConfig:
     checkpoint_every: int = 5_000         # env steps (written at the next episode end), plus every stage
     video: bool = True                    # render the final policy into the report
     progress: bool = True
+    device: str = "cpu"                   # auto | cpu | cuda[:N]: SAC and the reward models (ptrl.device)
 
     def __post_init__(self) -> None:
         if isinstance(self.sac, Mapping):

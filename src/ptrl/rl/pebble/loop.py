@@ -183,9 +183,9 @@ def _build(cfg: PebbleConfig, run: Path, teacher: Any, say: Callable[[str], None
     low, high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
     q0, v0 = mujoco_state(env)
     sac_cfg = dataclasses.replace(cfg.sac, buffer_size=cfg.total_steps)
-    agent = SAC(obs_dim, act_dim, sac_cfg, action_low=low, action_high=high, seed=cfg.seed)
+    agent = SAC(obs_dim, act_dim, sac_cfg, action_low=low, action_high=high, seed=cfg.seed, device=cfg.device)
     ensemble = RewardEnsemble(cfg.reward_model, cfg.model, obs_dim, act_dim, cfg.members, cfg.segment_length,
-                              seed=cfg.seed, batch_size=cfg.reward_batch_size)
+                              seed=cfg.seed, batch_size=cfg.reward_batch_size, device=cfg.device)
     buffer = ReplayBuffer(obs_dim, act_dim, cfg.total_steps, nq=q0.size, nv=v0.size)
     return _Parts(cfg, run, spec, env, agent, ensemble, buffer, np.random.default_rng(cfg.seed), RunningStd(),
                   low, high, teacher, criterion, task_statistics(cfg.task), say)
@@ -369,7 +369,7 @@ def _write_config(run: Path, cfg: PebbleConfig) -> None:
     new = cfg.to_dict()
     if path.exists():
         old = json.loads(path.read_text())
-        free = {"progress", "video", "eval_every", "eval_episodes", "checkpoint_every"}
+        free = {"progress", "video", "eval_every", "eval_episodes", "checkpoint_every", "device"}
         diff = sorted(k for k in new if k not in free and json.dumps(old.get(k), default=str) != json.dumps(new[k], default=str))
         if diff:
             raise ConfigError("this run folder was started with other settings", file=path, field=diff[0],
@@ -388,6 +388,7 @@ def _save_checkpoint(folder: Path, agent, ensemble, rng, ent_stats, buffer, st) 
     save_run_checkpoint(folder, buffer, {
         "agent": agent.state_dict(), "ensemble": ensemble.state_dict(), "rng": rng.bit_generator.state,
         "torch_rng": torch.get_rng_state(), "entropy": ent_stats.state_dict(), "st": dataclasses.asdict(st),
+        "cuda_rng": torch.cuda.get_rng_state(agent.device) if agent.device.type == "cuda" else None,
         "buffer_rewards": buffer.rewards[: buffer.size].copy()})
 
 
@@ -398,6 +399,8 @@ def _load_checkpoint(folder: Path, agent, ensemble, rng, ent_stats) -> tuple[Peb
     ensemble.load_state_dict(state["ensemble"])
     rng.bit_generator.state = state["rng"]
     torch.set_rng_state(state["torch_rng"])
+    if agent.device.type == "cuda" and state.get("cuda_rng") is not None:  # dropout masks of the PT ensemble
+        torch.cuda.set_rng_state(state["cuda_rng"], agent.device)
     ent_stats.load_state_dict(state["entropy"])
     st = PebbleState(**state["st"])
     _rewrite_logs(folder.parent, st)
