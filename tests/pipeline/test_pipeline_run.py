@@ -202,3 +202,36 @@ def test_given_preference_file_replaces_sampling_and_teacher(tmp_path):
     assert got == pairs
     done = json.loads((tmp_path / "run/teacher/done.json").read_text())
     assert done["info"]["teacher"] == prefs.teacher
+
+
+def test_batched_iql_gives_the_per_chain_results(tmp_path):
+    """The chains' agents trained as one K-agent update: same stages, same keys, the same scores
+    to float tolerance as one `train_iql` per chain; `computed_with` names the stages trained together."""
+    data = tiny_dataset(tmp_path / "tiny.npz")
+    kw = dict(methods=["mr", "task-reward"], seeds=[0, 1], torch_threads=1)
+    alone = run(tiny_config(data, **kw, **{"iql.batched": False}), tmp_path / "alone")
+    together = run(tiny_config(data, **kw), tmp_path / "together")
+    assert sorted(together.ran) == sorted(alone.ran)
+    for stage in ("iql/mr/seed0", "iql/task-reward/seed1", "evaluate/mr/seed1"):
+        a, b = (json.loads((tmp_path / d / stage / "done.json").read_text()) for d in ("alone", "together"))
+        assert a["key"] == b["key"]
+    done = json.loads((tmp_path / "together/iql/mr/seed1/done.json").read_text())
+    assert sorted(done["computed_with"]) == ["iql/mr/seed0", "iql/mr/seed1", "iql/task-reward/seed0",
+                                             "iql/task-reward/seed1"]
+    for a, b in zip(alone.results, together.results):
+        assert (a["method"], a["seed"]) == (b["method"], b["seed"])
+        assert b["return"] == pytest.approx(a["return"], rel=1e-3)
+    # the same folders finish either way: the per-chain trainer skips what the batched one did
+    assert run(tiny_config(data, **kw, **{"iql.batched": False}), tmp_path / "together").ran == []
+
+
+def test_batched_iql_reruns_only_the_stage_that_lost_its_marker(tmp_path):
+    data = tiny_dataset(tmp_path / "tiny.npz")
+    cfg = tiny_config(data, methods=["mr", "task-reward"], torch_threads=1)
+    run(cfg, tmp_path / "run")
+    (tmp_path / "run/iql/task-reward/seed0/done.json").unlink()
+    lines: list[str] = []
+    again = run_pipeline(config_from_dict(cfg), tmp_path / "run", log=lines.append)
+    assert again.ran == ["iql/task-reward/seed0"] and "[iql/task-reward/seed0] resuming" in lines
+    info = json.loads((tmp_path / "run/iql/task-reward/seed0/done.json").read_text())
+    assert info["info"]["resumed_from"] == 50 and "computed_with" not in info

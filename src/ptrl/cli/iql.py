@@ -105,6 +105,7 @@ def train_iql_command(
     device: Annotated[str, opt.device(" The whole dataset is kept on the device.")] = "auto",
 ) -> None:
     """Train IQL (official per-domain settings) on a dataset whose rewards are relabelled or true."""
+    from ptrl.device import resolve_device
     import numpy as np
     import torch
 
@@ -114,6 +115,7 @@ def train_iql_command(
     from ptrl.relabel.normalize import iql_rewards
     from ptrl.rl.iql import IQLConfig, train_iql
 
+    resolve_device(device)  # a bad spelling or a missing GPU fails before any data is read
     torch.set_num_threads(threads)
     spec = get_task(task)
     ds = load_dataset(dataset)

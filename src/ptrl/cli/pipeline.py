@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from ptrl.cli import options as opt
 from ptrl.errors import ConfigError
 
 #: configs/ beside src/ in a checkout (the demo's config lives there, next to the other examples).
@@ -42,6 +44,7 @@ def pipeline(
     make_report: Annotated[
         bool, typer.Option("--report/--no-report", help="Write RUN_DIR/report.html at the end.")
     ] = True,
+    device: Annotated[str, opt.device(" Default: the config's `device` (auto).")] = None,
 ) -> None:
     """Run dataset → queries → teacher → reward model → relabel → IQL → evaluate for every method × seed.
 
@@ -51,7 +54,7 @@ def pipeline(
     """
     from ptrl.pipeline import load_config
 
-    cfg = load_config(config, set_)
+    cfg = load_config(config, [*set_, *([f"device={json.dumps(device)}"] if device else [])])
     run_dir = out or Path("runs") / cfg.name
     _run(cfg, run_dir, make_report)
 
@@ -98,6 +101,7 @@ def demo(
         Path, typer.Option("--config", help="Demo config (default: configs/demo.toml of the checkout).")
     ] = None,
     set_: Annotated[list[str], typer.Option("--set", help="Override a config key, e.g. --set iql.steps=5000.")] = [],
+    device: Annotated[str, opt.device(" Default: the config's `device` (auto).")] = None,
 ) -> None:
     """A small but real end-to-end job (about 15 minutes on 2 CPU cores): Hopper data, a human-like scripted
     teacher, PT, MR and NMR reward models, relabelling, a short IQL run each (and one on the task reward),
@@ -107,7 +111,7 @@ def demo(
     path = config or CONFIGS_DIR / "demo.toml"
     if not path.exists():
         raise ConfigError("demo config not found (run from a checkout, or pass --config)", file=path)
-    _run(load_config(path, set_), out, True)
+    _run(load_config(path, [*set_, *([f"device={json.dumps(device)}"] if device else [])]), out, True)
 
 
 def _run(cfg, run_dir: Path, make_report: bool) -> None:

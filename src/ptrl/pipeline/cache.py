@@ -61,12 +61,44 @@ class Stages:
         `fn` writes its outputs into `folder` and returns JSON-able info (numbers downstream stages
         and the report need); `resume` is True when an interrupted attempt with the same key exists.
         """
-        key = stage_key(inputs)
+        return self.run_many([name], [inputs], lambda folders, resumes: [fn(folders[0], resumes[0])])[0]
+
+    def run_many(self, names: list[str], inputs: list[Mapping[str, Any]],
+                 fn: Callable[[list[Path], list[bool]], list[Mapping[str, Any]]]) -> list[dict[str, Any]]:
+        """`run` for stages computed together (the K-agent IQL): `fn(folders, resumes)` gets the
+        stages still to do and returns one info dict each; every stage keeps its own folder, key
+        and done.json, exactly as if it had run alone."""
+        out: list[dict[str, Any] | None] = [None] * len(names)
+        todo: list[tuple[int, str, Path, bool]] = []
+        for i, (name, inp) in enumerate(zip(names, inputs)):
+            key = stage_key(inp)
+            previous = self.done(name)
+            if previous is not None and previous.get("key") == key:
+                self.records.append(StageRecord(name, False, 0.0))
+                out[i] = previous
+            else:
+                folder, resume = self._prepare(name, key, previous)
+                todo.append((i, key, folder, resume))
+        if todo:
+            t0, c0 = time.perf_counter(), time.process_time()
+            infos = fn([f for _, _, f, _ in todo], [r for *_, r in todo])
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+            together = [names[i] for i, *_ in todo] if len(todo) > 1 else None
+            for (i, key, folder, _), info in zip(todo, infos):
+                # CPU seconds too: on a shared machine they say what the stage costs, wall time how busy it was.
+                record = {"stage": names[i], "key": key, "inputs": dict(inputs[i]), "info": dict(info),
+                          "seconds": round(seconds, 3), "cpu_seconds": round(cpu, 3), "finished_at": now()}
+                if together:
+                    record["computed_with"] = together  # seconds are those of the joint computation
+                write_json_atomic(folder / "done.json", record)
+                self.records.append(StageRecord(names[i], True, seconds))
+                self.log(f"[{names[i]}] done in {seconds:.1f} s")
+                out[i] = record
+        return out  # type: ignore[return-value]
+
+    def _prepare(self, name: str, key: str, previous: Mapping[str, Any] | None) -> tuple[Path, bool]:
+        """The stage's folder, emptied unless it holds an interrupted attempt with the same key."""
         folder = self.run_dir / name
-        previous = self.done(name)
-        if previous is not None and previous.get("key") == key:
-            self.records.append(StageRecord(name, False, 0.0))
-            return previous
         started = folder / "started.json"
         resume = False
         if folder.exists():
@@ -79,16 +111,7 @@ class Stages:
         folder.mkdir(parents=True, exist_ok=True)
         write_json_atomic(started, {"stage": name, "key": key, "started_at": now()})
         self.log(f"[{name}] {'resuming' if resume else 'running'}")
-        t0, c0 = time.perf_counter(), time.process_time()
-        info = dict(fn(folder, resume))
-        seconds = time.perf_counter() - t0
-        # CPU seconds too: on a shared machine they say what the stage costs, wall time says how busy it was.
-        record = {"stage": name, "key": key, "inputs": dict(inputs), "info": info, "seconds": round(seconds, 3),
-                  "cpu_seconds": round(time.process_time() - c0, 3), "finished_at": now()}
-        write_json_atomic(folder / "done.json", record)
-        self.records.append(StageRecord(name, True, seconds))
-        self.log(f"[{name}] done in {seconds:.1f} s")
-        return record
+        return folder, resume
 
 
 def now() -> str:

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ptrl.configfile import apply_override, apply_overrides, build_dataclass, read_toml
+from ptrl.device import resolve_device
 from ptrl.envs.registry import get_task
 from ptrl.errors import ConfigError
 from ptrl.relabel.normalize import check_method
@@ -104,6 +105,9 @@ class IQLStageConfig:
     eval_interval: int = 5_000  # official README, MuJoCo
     eval_episodes: int = 10  # official README, MuJoCo
     overrides: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # Train the chains' agents together as stacked networks (`train_iql_batched`): each agent is its
+    # single run to float tolerance, so this is not part of the stage key. false: one agent per chain.
+    batched: bool = True
 
 
 @dataclasses.dataclass
@@ -133,6 +137,7 @@ class PipelineConfig:
     seeds: list[int] = dataclasses.field(default_factory=lambda: list(range(8)))  # paper: 8 runs
     workers: int = 1  # (method, seed) chains run in this many processes, one torch thread each
     torch_threads: int = 0  # 0: torch's default when workers == 1, else 1
+    device: str = "auto"  # auto | cpu | cuda[:N]: reward training, relabelling and IQL (not in any stage key)
     dataset: DatasetConfig = dataclasses.field(default_factory=DatasetConfig)
     queries: QueriesConfig = dataclasses.field(default_factory=QueriesConfig)
     teacher: TeacherConfig = dataclasses.field(default_factory=TeacherConfig)
@@ -168,6 +173,10 @@ class PipelineConfig:
                                ("torch_threads", self.torch_threads, 0)):
             if value < lo:
                 raise ConfigError("value too small", file=file, field=key, found=value, expected=f">= {lo}")
+        try:
+            resolve_device(self.device)
+        except ConfigError as exc:
+            raise ConfigError(str(exc), file=file) from None
         if self.relabel.mode not in ("last", "mean"):
             raise ConfigError("unknown relabel mode", file=file, field="relabel.mode", found=self.relabel.mode,
                               expected="'last' or 'mean'")

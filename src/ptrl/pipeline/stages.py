@@ -2,14 +2,15 @@
 
 dataset (load or `ptrl.collect`) → queries (`sample_queries`) → teacher (`make_teacher(...).label`) →
 per (method, seed): reward (`train_reward_model`, held-out metrics) → relabel (`relabel` and
-`iql_rewards`) → iql (`train_iql`) → evaluate (`evaluate`). Each returns the JSON info its
-`done.json` keeps; `Stages.run` decides whether it runs at all (`ptrl.pipeline.cache`).
+`iql_rewards`) → iql (`train_iql`, or `train_iql_batched` for all chains at once) → evaluate
+(`evaluate`). Each returns the JSON info its `done.json` keeps; `Stages.run` decides whether it runs
+at all (`ptrl.pipeline.cache`).
 """
 from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,7 @@ from ptrl.pipeline.config import CollectSpec, IQLStageConfig, PipelineConfig, Re
 from ptrl.relabel import relabel, window_from_checkpoint
 from ptrl.relabel.normalize import iql_rewards
 from ptrl.rl.evaluate import evaluate
-from ptrl.rl.iql import IQLConfig, load_policy, train_iql
+from ptrl.rl.iql import IQLConfig, load_policy, train_iql, train_iql_batched
 from ptrl.teachers import make_teacher
 from ptrl.training import train_reward_model
 from ptrl.training.config import TrainConfig
@@ -205,6 +206,8 @@ def reward_stage(config: PipelineConfig, stages: Stages, method: str, seed: int,
         model, train_config = _build_reward_model(config.reward.preset, method, ds, seed, model_over, train_over)
         if "progress" not in train_over:  # not part of the key: it changes nothing the stage produces
             train_config = train_config.replace(progress=progress)
+        if "device" not in train_over:  # nor is the device (the same training, to float tolerance)
+            train_config = train_config.replace(device=config.device)
         result = train_reward_model(model, prefs, ds, train_config, folder / "train", seed=seed, resume=resume)
         info: dict[str, Any] = {"checkpoint": str(Path(result.best_checkpoint).relative_to(stages.run_dir)),
                                 "metrics_csv": str((folder / "train" / "metrics.csv").relative_to(stages.run_dir)),
@@ -271,7 +274,7 @@ def relabel_stage(config: PipelineConfig, stages: Stages, method: str, seed: int
         else:
             ckpt = stages.run_dir / reward_done["info"]["checkpoint"]
             r_hat = _relabel(load_reward_model(ckpt), ds, r, ckpt, config.queries.segment_length,
-                             RunLayout(stages.run_dir).cache)
+                             RunLayout(stages.run_dir).cache, config.device)
             rewards, _ = iql_rewards(ds, task.domain, task.max_episode_steps, relabelled=r_hat, method=r.normalize,
                                      field="relabel.normalize")
             how = f"relabelled ({r.mode}{', diff' if r.diff else ''}), normalised: {r.normalize}"
@@ -288,37 +291,68 @@ def relabel_stage(config: PipelineConfig, stages: Stages, method: str, seed: int
 
 
 def _relabel(model: Any, ds: Any, r: RelabelConfig, checkpoint: Path, segment_length: int,
-             cache_dir: Path) -> np.ndarray:
+             cache_dir: Path, device: str) -> np.ndarray:
     """r̂ per transition; the window defaults to the model's training segment length (paper §4)."""
     window = r.window or window_from_checkpoint(checkpoint) or segment_length
-    return relabel(model, ds, window, mode=r.mode, diff=r.diff, cache_dir=cache_dir)
+    return relabel(model, ds, window, mode=r.mode, diff=r.diff, cache_dir=cache_dir, device=device)
+
+
+def _iql_inputs(c: IQLStageConfig, relabel_done: Mapping[str, Any], seed: int, task: Any) -> dict[str, Any]:
+    """The IQL stage's key inputs; `batched` is left out (it changes nothing beyond float rounding)."""
+    own = {k: v for k, v in dataclasses.asdict(c).items() if k != "batched"}
+    return {"relabel": relabel_done["key"], "seed": seed, "task": task.name, **own}
 
 
 def iql_stage(config: PipelineConfig, stages: Stages, method: str, seed: int, relabel_done: Mapping[str, Any],
                task: Any, dataset: Callable[[], Any], progress: bool = False) -> dict[str, Any]:
     """Train IQL on the dataset with the relabelled rewards; keeps the evaluation curve."""
     c = config.iql
-    inputs = {"relabel": relabel_done["key"], "seed": seed, "task": task.name, **dataclasses.asdict(c)}
     layout = RunLayout(stages.run_dir)
 
     def run(folder: Path, resume: bool) -> dict[str, Any]:
         ds = dataset().with_rewards(np.load(layout.rewards(method, seed)))
-        return _train_iql(ds, task, c, seed, folder, resume, progress)
+        evaluate_during = c.eval_episodes > 0
+        result = train_iql(ds, _iql_config(task, c), task=task if evaluate_during else None, out_dir=folder,
+                           seed=seed, eval_every=c.eval_interval if evaluate_during else None,
+                           eval_episodes=c.eval_episodes, resume=resume, progress=progress, device=config.device)
+        return _iql_info(result)
 
-    return stages.run(layout.stage_name("iql", method, seed), inputs, run)
+    return stages.run(layout.stage_name("iql", method, seed), _iql_inputs(c, relabel_done, seed, task), run)
 
 
-def _train_iql(ds: Any, task: Any, c: IQLStageConfig, seed: int, folder: Path, resume: bool,
-               progress: bool) -> dict[str, Any]:
+def iql_stages_batched(config: PipelineConfig, stages: Stages, chains: Sequence[tuple[str, int]],
+                       relabel_dones: Sequence[Mapping[str, Any]], task: Any, dataset: Callable[[], Any],
+                       progress: bool = False) -> list[dict[str, Any]]:
+    """The IQL stages of several (method, seed) chains on one dataset, trained as one K-agent update
+    (`train_iql_batched`); each stage keeps its own folder, key and done.json."""
+    c = config.iql
+    layout = RunLayout(stages.run_dir)
+    names = [layout.stage_name("iql", m, s) for m, s in chains]
+    inputs = [_iql_inputs(c, r, s, task) for (_, s), r in zip(chains, relabel_dones)]
+    by_folder = {stages.run_dir / n: ms for n, ms in zip(names, chains)}
+
+    def run(folders: list[Path], resumes: list[bool]) -> list[dict[str, Any]]:
+        todo = [by_folder[f] for f in folders]
+        evaluate_during = c.eval_episodes > 0
+        results = train_iql_batched(
+            dataset(), _iql_config(task, c), seeds=[s for _, s in todo], out_dirs=folders,
+            rewards=[np.load(layout.rewards(m, s)) for m, s in todo], task=task if evaluate_during else None,
+            eval_every=c.eval_interval if evaluate_during else None, eval_episodes=c.eval_episodes,
+            progress=progress, device=config.device)  # resume: folders not resumable were emptied by Stages
+        return [_iql_info(r) for r in results]
+
+    return stages.run_many(names, inputs, run)
+
+
+def _iql_config(task: Any, c: IQLStageConfig) -> IQLConfig:
     try:
-        iql_config = IQLConfig.for_domain(task.domain, **{**c.overrides, "max_steps": c.steps})
+        return IQLConfig.for_domain(task.domain, **{**c.overrides, "max_steps": c.steps})
     except TypeError as exc:
         raise ConfigError(f"unknown IQL option ({exc})", field="iql.overrides", found=sorted(c.overrides),
                           expected="IQLConfig fields") from None
-    evaluate_during = c.eval_episodes > 0
-    result = train_iql(ds, iql_config, task=task if evaluate_during else None, out_dir=folder, seed=seed,
-                       eval_every=c.eval_interval if evaluate_during else None, eval_episodes=c.eval_episodes,
-                       resume=resume, progress=progress)
+
+
+def _iql_info(result: Any) -> dict[str, Any]:
     final = result.final or {}
     return {"policy": ".", "curve": "eval.csv", "steps": result.steps, "resumed_from": result.resumed_from,
             "evaluations": len(result.evaluations),
