@@ -67,21 +67,21 @@ class _Capture:
             h.remove()
 
 
-def _run(name: str, group: str, golden_dir: Path):
+def _run(name: str, group: str, golden_dir: Path, device: torch.device):
     z, meta = _load(golden_dir, name)
     kind = FIXTURES[name]
-    model = from_flax(kind, z, meta["config"])
+    model = from_flax(kind, z, meta["config"]).to(device)
     use_mask = group == "masked" and kind == "pt"  # MR/NMR golden = the code, which ignores the mask
     outs, caps = [], []
     for s in ("", "_2"):
         cap = _Capture(model)
-        mask = torch.tensor(z[f"attn_mask{s}"]) if use_mask else None
-        outs.append(model(torch.tensor(z[f"states{s}"]), torch.tensor(z[f"actions{s}"]),
-                          torch.tensor(z[f"timesteps{s}"]), mask))
+        mask = torch.tensor(z[f"attn_mask{s}"], device=device) if use_mask else None
+        outs.append(model(*(torch.tensor(z[f"{k}{s}"], device=device) for k in ("states", "actions", "timesteps")),
+                          mask))
         cap.close()
         caps.append(cap.out)
     logits = torch.stack([outs[0].score, outs[1].score], dim=-1)  # (B, 2)
-    labels = torch.tensor(z["labels"])
+    labels = torch.tensor(z["labels"], device=device)
     loss = -(labels * torch.log_softmax(logits, dim=-1)).sum(-1).mean()
     model.zero_grad()
     loss.backward()
@@ -89,8 +89,8 @@ def _run(name: str, group: str, golden_dir: Path):
 
 
 @pytest.mark.parametrize("name,group", CASES)
-def test_forward_matches_official(golden_dir, name, group):
-    z, meta, model, outs, caps, logits, loss = _run(name, group, golden_dir)
+def test_forward_matches_official(golden_dir, name, group, device):
+    z, meta, model, outs, caps, logits, loss = _run(name, group, golden_dir, device)
     kind = FIXTURES[name]
     pre = "nomask/" if group == "nomask" else ""
     masked = group == "masked" and kind == "pt"
@@ -99,17 +99,17 @@ def test_forward_matches_official(golden_dir, name, group):
         m = z[f"attn_mask{s2}"].astype(bool) if masked else np.ones_like(z[f"attn_mask{s2}"], dtype=bool)
         padded_segment = ~m.all(axis=1)  # (B,)
         sfx = f"_{seg}"
-        _close(f"value{sfx}", out.rewards.detach().numpy(), z[f"{pre}value{sfx}"], m)
+        _close(f"value{sfx}", out.rewards.detach().cpu().numpy(), z[f"{pre}value{sfx}"], m)
         logit_real = ~padded_segment
-        _close(f"segment_logit{sfx}", out.score.detach().numpy(), z[f"{pre}segment_logit{sfx}"], logit_real)
+        _close(f"segment_logit{sfx}", out.score.detach().cpu().numpy(), z[f"{pre}segment_logit{sfx}"], logit_real)
         if kind == "pt":
-            x = cap["gpt_out"].view(*m.shape, 2, -1)[:, :, 1].numpy()
+            x = cap["gpt_out"].view(*m.shape, 2, -1)[:, :, 1].cpu().numpy()
             _close(f"hidden{sfx}", x, z[f"{pre}hidden{sfx}"], m[..., None])
         if f"{pre}pref_attn{sfx}" in z:
             alpha, w, r = out.attention.detach(), out.weights.detach(), out.rewards.detach()
-            _close(f"pref_attn{sfx}", alpha.numpy(), z[f"{pre}pref_attn{sfx}"], m[:, :, None])
-            _close(f"importance{sfx}", w.numpy(), z[f"{pre}importance{sfx}"], m)
-            zi = (alpha @ r.unsqueeze(-1)).squeeze(-1).numpy()
+            _close(f"pref_attn{sfx}", alpha.cpu().numpy(), z[f"{pre}pref_attn{sfx}"], m[:, :, None])
+            _close(f"importance{sfx}", w.cpu().numpy(), z[f"{pre}importance{sfx}"], m)
+            zi = (alpha @ r.unsqueeze(-1)).squeeze(-1).cpu().numpy()
             _close(f"weighted_sum{sfx}", zi, z[f"{pre}weighted_sum{sfx}"], m)
         else:
             assert out.attention is None and out.weights is None
@@ -117,23 +117,23 @@ def test_forward_matches_official(golden_dir, name, group):
         for layer in range(len(getattr(model, "blocks", []))):
             key = f"{pre}gpt_attn{sfx}/layer{layer}"
             if key in z:
-                _close(key, cap[f"gpt_attn/layer{layer}"].numpy(), z[key], tokens[:, None, :, None])
+                _close(key, cap[f"gpt_attn/layer{layer}"].cpu().numpy(), z[key], tokens[:, None, :, None])
         for key in z:
             if key.startswith(f"{pre}debug/") and key.endswith(sfx):
                 base = key[len(f"{pre}debug/"):-len(sfx)]
-                got = cap[base].numpy()
+                got = cap[base].cpu().numpy()
                 real = tokens[..., None] if got.shape[1] == 2 * m.shape[1] else m[..., None]
                 _close(key, got, z[key], real)
         if kind == "nmr":
-            _close(f"lstm_h{sfx}", cap["lstm_h"].numpy(), z[f"lstm_h{sfx}"])
+            _close(f"lstm_h{sfx}", cap["lstm_h"].cpu().numpy(), z[f"lstm_h{sfx}"])
     any_pad = masked and not (z["attn_mask"].all() and z["attn_mask_2"].all())
-    _close("logits", logits.detach().numpy(), z[f"{pre}logits"], padded_loose=any_pad)
-    _close("loss", loss.detach().numpy(), z[f"{pre}loss"], padded_loose=any_pad)
+    _close("logits", logits.detach().cpu().numpy(), z[f"{pre}logits"], padded_loose=any_pad)
+    _close("loss", loss.detach().cpu().numpy(), z[f"{pre}loss"], padded_loose=any_pad)
 
 
 @pytest.mark.parametrize("name,group", CASES)
-def test_gradients_match_official(golden_dir, name, group):
-    z, meta, model, *_ = _run(name, group, golden_dir)
+def test_gradients_match_official(golden_dir, name, group, device):
+    z, meta, model, *_ = _run(name, group, golden_dir, device)
     pre = "nomask/" if group == "nomask" else ""
     zeros_spec = meta["exact_zero_gradient_entries"]
     zeros = zeros_spec.get("all") or zeros_spec.get(group, {})
@@ -154,9 +154,9 @@ def test_gradients_match_official(golden_dir, name, group):
         np.testing.assert_allclose(got[~exact_zero], ref[~exact_zero], rtol=0, atol=tol, err_msg=leaf)
 
 
-def test_masked_call_real_positions_are_strict(golden_dir):
+def test_masked_call_real_positions_are_strict(golden_dir, device):
     """Beyond the loose padded tolerance: unpadded pairs' logits in the masked call match strictly."""
-    z, meta, model, outs, caps, logits, loss = _run("pt_paper", "masked", golden_dir)
+    z, meta, model, outs, caps, logits, loss = _run("pt_paper", "masked", golden_dir, device)
     real_pairs = z["attn_mask"].all(1) & z["attn_mask_2"].all(1)
     assert real_pairs.sum() >= 2
-    _close("logits@pairs_without_pad", logits.detach().numpy()[real_pairs], z["logits"][real_pairs])
+    _close("logits@pairs_without_pad", logits.detach().cpu().numpy()[real_pairs], z["logits"][real_pairs])

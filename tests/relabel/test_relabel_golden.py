@@ -1,6 +1,8 @@
 """The official relabeller and normaliser, number by number (golden `relabel` fixture, README §6–§7)."""
 from __future__ import annotations
 
+import copy
+
 import json
 
 import numpy as np
@@ -67,9 +69,11 @@ def test_windows_match_exactly(golden):
     ("mr", "mr", "last", False),
 ])
 @pytest.mark.parametrize("path", ["fast", "naive"])
-def test_rewards_match(golden, name, model, mode, diff, path):
-    fn = relabel if path == "fast" else relabel_naive
-    out = fn(golden[model], golden["ds"], H, mode, diff)
+def test_rewards_match(golden, name, model, mode, diff, path, device):
+    if path == "fast":
+        out = relabel(golden[model], golden["ds"], H, mode, diff, device=device)
+    else:
+        out = relabel_naive(copy.deepcopy(golden[model]).to(device), golden["ds"], H, mode, diff)
     assert out.shape == (70,) and out.dtype == np.float32
     close(out, golden["z"][f"rewards/{name}"])
 
@@ -90,14 +94,14 @@ def test_normalize_of_our_relabelling(golden):
 
 
 @pytest.mark.parametrize("segment", ["1", "2"])
-def test_fast_one_layer_kernel_matches_official_paper_size(golden_dir, segment):
+def test_fast_one_layer_kernel_matches_official_paper_size(golden_dir, segment, device):
     """FastPT (observations 1–3) against the official r̂ of `pt_paper` at every real step, padded
     segments included (pad1 = 37 steps, pad2 = 99: a single real step)."""
     from ptrl.relabel import FastPT
 
     z = np.load(golden_dir / "pt_paper.npz")
     cfg = json.loads((golden_dir / "pt_paper.json").read_text())["config"]
-    model = from_flax("pt", dict(z), cfg)
+    model = from_flax("pt", dict(z), cfg).to(device)
     obs, act, mask = z[f"states{'' if segment == '1' else '_2'}"], z[f"actions{'' if segment == '1' else '_2'}"], \
         z[f"attn_mask{'' if segment == '1' else '_2'}"]
     ref = z[f"value_{segment}"]  # (B, H) r̂

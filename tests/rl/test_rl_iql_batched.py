@@ -45,27 +45,27 @@ def _rewards(ds: EpisodeDataset, k: int) -> list[np.ndarray]:
 
 
 @pytest.mark.parametrize("order,dropout", [("official", None), ("joint", None), ("official", 0.1)])
-def test_agent_k_follows_the_single_agent_trajectory(order, dropout):
+def test_agent_k_follows_the_single_agent_trajectory(order, dropout, device):
     """Same seed, same reward, same batches: every agent's parameters stay those of its own single run."""
     torch.set_num_threads(1)
     ds = _dataset()
     cfg = IQLConfig(update_order=order, dropout=dropout, **TINY)
     seeds, rewards = [0, 5, 9], _rewards(ds, 3)
-    base = transition_table(ds, cfg)
-    table = BatchedTable(base.table, torch.stack([torch.from_numpy(r)[base.rows] for r in rewards]),
+    base = transition_table(ds, cfg, device=device)
+    table = BatchedTable(base.table, torch.stack([torch.from_numpy(r)[base.rows] for r in rewards]).to(device),
                          base.obs_dim, base.act_dim)
-    bat = BatchedIQL(base.obs_dim, base.act_dim, cfg, seeds)
+    bat = BatchedIQL(base.obs_dim, base.act_dim, cfg, seeds, device=device)
     gens = [torch.Generator().manual_seed(s + 2) for s in seeds]
     singles = []
     for seed, r in zip(seeds, rewards):
-        agent, g, t = IQL(base.obs_dim, base.act_dim, cfg, seed=seed), torch.Generator().manual_seed(seed + 2), \
-            transition_table(ds.with_rewards(r), cfg)
+        agent, g, t = IQL(base.obs_dim, base.act_dim, cfg, seed=seed, device=device), \
+            torch.Generator().manual_seed(seed + 2), transition_table(ds.with_rewards(r), cfg, device=device)
         singles.append((agent, g, t))
     for i in range(150):
         metrics = bat.update(table.sample(cfg.batch_size, gens), metrics=i == 149)
         single_metrics = [a.update(t.sample(cfg.batch_size, g), metrics=i == 149) for a, g, t in singles]
     for k, (agent, _, _) in enumerate(singles):
-        diff = (_flat(bat.agent(k)) - _flat(agent)).abs().max().item()
+        diff = (_flat(bat.agent(k)) - _flat(agent).cpu()).abs().max().item()
         assert diff < 1e-4, (k, diff)
         assert bat.agent(k).step == agent.step == 150
         assert metrics[k]["critic_loss"] == pytest.approx(single_metrics[k]["critic_loss"], rel=1e-3)

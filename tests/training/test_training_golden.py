@@ -44,20 +44,20 @@ def _strip(arrays, prefix):
     return {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix + "params/")}
 
 
-def test_three_optimizer_steps_match_official(optim):
+def test_three_optimizer_steps_match_official(optim, device):
     from ptrl.models import flax_gradients, from_flax
 
     arrays, meta = optim
     config = meta["config"]
     assert config["resid_pdrop"] == config["attn_pdrop"] == config["embd_pdrop"] == 0.0
-    model = from_flax("pt", _strip(arrays, "init/"), config).train()  # training=True path, dropout 0
+    model = from_flax("pt", _strip(arrays, "init/"), config).to(device).train()  # training=True path, dropout 0
     cfg = TrainConfig.for_model("pt", epochs=50)
     opt = make_optimizer(model, cfg)
     sched = make_schedule(cfg, epochs=50, num_batches=1)  # schedule/N100_B256_E50: interval 1
     assert (sched.warmup_steps, sched.total_steps) == (config["warmup_steps"], config["total_steps"])
     f = lambda k: torch.from_numpy(arrays[k])  # noqa: E731
     batch = PairBatch(f("states"), f("actions"), f("timesteps").long(), f("states_2"), f("actions_2"),
-                      f("timesteps_2").long(), f("labels")[:, 1].clone())
+                      f("timesteps_2").long(), f("labels")[:, 1].clone()).to(device)
     exact_zero = meta["exact_zero_gradient_entries"]["nomask"]
     # positions of the exact-zero entries in torch layout: mark them NaN in Flax layout and map through
     marked = {k: v.copy() for k, v in _strip(arrays, "init/").items()}
@@ -84,6 +84,6 @@ def test_three_optimizer_steps_match_official(optim):
         worst = 0.0
         for name, p in model.state_dict().items():
             keep = ~skip[name]
-            diff = (p - want[name]).abs()[keep]
+            diff = (p.cpu() - want[name]).abs()[keep]
             worst = max(worst, float(diff.max()) if diff.numel() else 0.0)
         assert worst < 1e-5, f"step{n}: params differ by {worst:.3g} away from the exact-zero entries"
