@@ -143,7 +143,8 @@ def _param_diff(precision: str, device: str, steps: int = 200) -> dict:
     return {"max_param_diff_vs_single": diff(agents.agent(0), one), "single_1_vs_2_threads_diff": diff(one, two)}
 
 
-def run_agents(k: int, workers: int, rounds: int, per_round: int, precision: str, device: str) -> dict:
+def run_agents(k: int, workers: int, rounds: int, per_round: int, precision: str, device: str,
+               groups: int | None = None) -> dict:
     import multiprocessing as mp
 
     dev = str(resolve_device(device))
@@ -158,7 +159,7 @@ def run_agents(k: int, workers: int, rounds: int, per_round: int, precision: str
         procs.append(proc)
     for pipe in pipes:
         assert pipe.recv() == "ready"
-    agents, tables, samplers = _batched(k, precision, dev)
+    agents, tables, samplers = _batched(k, precision, dev, groups)
     step = lambda: agents.run(tables, samplers, 10, BATCH)  # noqa: E731  (10 updates per call)
     _timed(step, 1)
     wall = {"batched": 0.0, "baseline": 0.0}
@@ -240,10 +241,11 @@ def main() -> None:
     p.add_argument("--agents", type=int, default=0, help="K agents in one batched update vs the pipeline's workers")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="baseline worker processes (--agents)")
     p.add_argument("--device", default="cpu", help="device of the batched agents (--agents)")
+    p.add_argument("--groups", type=int, default=None, help="stacked groups of the batched agents (default: per thread)")
     a = p.parse_args()
     if a.agents:
         precision = "auto" if a.precision == "both" else a.precision
-        r = run_agents(a.agents, a.workers, a.rounds, a.per_round, precision, a.device)
+        r = run_agents(a.agents, a.workers, a.rounds, a.per_round, precision, a.device, a.groups)
         print(json.dumps(r) if a.json else "\n".join(f"{key:>28}: {v}" for key, v in r.items()))
         return
     threads = a.threads or ([1] if a.json else [1, 2])
