@@ -103,13 +103,14 @@ def _single_worker(conn, per_round: int, seed: int) -> None:
         conn.send(_timed(lambda: agent.update(table.sample(BATCH, g)), per_round)[0])
 
 
-def _batched(k: int, precision: str, device: str, groups: int | None = None):
+def _batched(k: int, precision: str, device: str, groups: int | None = None, compile: bool = False):
     """K agents as `GroupedIQL` (default groups: one per torch thread on a CPU), their tables and samplers."""
     ds, cfg = _data(), IQLConfig(precision=precision)
     base = transition_table(ds, cfg, device=device)
     rewards = torch.from_numpy(np.random.default_rng(1).standard_normal((k, len(base))).astype(np.float32))
     rewards[0] = base.table[:, base.obs_dim + base.act_dim].cpu()  # agent 0 learns the dataset's own reward
-    agents = GroupedIQL(base.obs_dim, base.act_dim, cfg, list(range(k)), device=device, groups=groups)
+    agents = GroupedIQL(base.obs_dim, base.act_dim, cfg, list(range(k)), device=device, groups=groups,
+                        compile=compile)
     tables = [BatchedTable(base.table, part.to(device), base.obs_dim, base.act_dim)
               for part in map(torch.stack, agents.split(list(rewards)))]
     return agents, tables, agents.split([torch.Generator().manual_seed(s + 2) for s in range(k)])
@@ -144,7 +145,7 @@ def _param_diff(precision: str, device: str, steps: int = 200) -> dict:
 
 
 def run_agents(k: int, workers: int, rounds: int, per_round: int, precision: str, device: str,
-               groups: int | None = None) -> dict:
+               groups: int | None = None, compile: bool = False) -> dict:
     import multiprocessing as mp
 
     dev = str(resolve_device(device))
@@ -159,7 +160,7 @@ def run_agents(k: int, workers: int, rounds: int, per_round: int, precision: str
         procs.append(proc)
     for pipe in pipes:
         assert pipe.recv() == "ready"
-    agents, tables, samplers = _batched(k, precision, dev, groups)
+    agents, tables, samplers = _batched(k, precision, dev, groups, compile)
     step = lambda: agents.run(tables, samplers, 10, BATCH)  # noqa: E731  (10 updates per call)
     _timed(step, 1)
     wall = {"batched": 0.0, "baseline": 0.0}
@@ -179,7 +180,7 @@ def run_agents(k: int, workers: int, rounds: int, per_round: int, precision: str
     agents.close()
     batched_rate = rounds * batched_rounds * 10 * k / wall["batched"]
     baseline_rate = rounds * per_round * workers / wall["baseline"]
-    return {"agents": k, "groups": len(agents.groups), "workers": workers, "precision": agents.precision,
+    return {"agents": k, "groups": len(agents.groups), "compile": compile, "workers": workers, "precision": agents.precision,
             "device": dev, "threads": torch.get_num_threads(),
             "batched_agent_updates_per_s": round(batched_rate, 1),
             "baseline_agent_updates_per_s": round(baseline_rate, 1),
@@ -245,7 +246,7 @@ def main() -> None:
     a = p.parse_args()
     if a.agents:
         precision = "auto" if a.precision == "both" else a.precision
-        r = run_agents(a.agents, a.workers, a.rounds, a.per_round, precision, a.device, a.groups)
+        r = run_agents(a.agents, a.workers, a.rounds, a.per_round, precision, a.device, a.groups, a.compile)
         print(json.dumps(r) if a.json else "\n".join(f"{key:>28}: {v}" for key, v in r.items()))
         return
     threads = a.threads or ([1] if a.json else [1, 2])

@@ -165,7 +165,8 @@ class BatchedIQL:
     """K IQL learners with stacked weights; `update(batch)` is one step of every agent (K, B, W)."""
 
     def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, seeds: Sequence[int],
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", compile: bool = False) -> None:
+        """`compile=True` runs the two loss functions through `torch.compile`, as `IQL(compile=True)`."""
         if not seeds:
             raise ConfigError("need at least one agent", field="seeds", found=list(seeds))
         self.config, self.obs_dim, self.act_dim = config, int(obs_dim), int(act_dim)
@@ -194,6 +195,8 @@ class BatchedIQL:
         self.precision = resolve_precision(config.precision, self.device)
         self._autocast = lambda: torch.autocast(self.device.type, dtype=torch.bfloat16,
                                                 enabled=self.precision == "bf16")
+        self._value_fn = torch.compile(self._value_loss) if compile else self._value_loss
+        self._rest_fn = torch.compile(self._critic_actor_losses) if compile else self._critic_actor_losses
 
     def _nets(self) -> tuple[nn.Module, ...]:
         return self.actor, self.critic, self.target_critic, self.value
@@ -235,12 +238,12 @@ class BatchedIQL:
     def update(self, batch: torch.Tensor, metrics: bool = False) -> list[dict[str, float]]:
         """One IQL step of every agent on its packed batch (K, B, W); per-agent metrics when asked."""
         cfg, ds, da = self.config, self.obs_dim, self.act_dim
-        value_loss, q_target, v = self._value_loss(batch[..., :ds], batch[..., :ds + da])
+        value_loss, q_target, v = self._value_fn(batch[..., :ds], batch[..., :ds + da])
         self._value.zero_grad()
         if cfg.update_order == "official":
             value_loss.sum().backward()  # Σ over agents: each agent's gradient is its own loss's
             self.value_optimizer.step(cfg.value_lr)
-        critic_loss, actor_loss, q_mean, adv_mean = self._critic_actor_losses(batch, q_target, v)
+        critic_loss, actor_loss, q_mean, adv_mean = self._rest_fn(batch, q_target, v)
         self._critic.zero_grad()
         self._actor.zero_grad()
         total = critic_loss.sum() + actor_loss.sum()
@@ -315,7 +318,7 @@ class GroupedIQL:
     """
 
     def __init__(self, obs_dim: int, act_dim: int, config: IQLConfig, seeds: Sequence[int],
-                 device: str | torch.device = "cpu", groups: int | None = None) -> None:
+                 device: str | torch.device = "cpu", groups: int | None = None, compile: bool = False) -> None:
         device = torch.device(device)
         k = len(seeds)
         g = groups or (min(k, torch.get_num_threads()) if device.type == "cpu" else 1)
@@ -323,7 +326,7 @@ class GroupedIQL:
             raise ConfigError("groups must lie between 1 and the number of agents", field="groups", found=g,
                               expected=f"1 … {k}")
         bounds = [round(i * k / g) for i in range(g + 1)]
-        self.groups = [BatchedIQL(obs_dim, act_dim, config, seeds[a:b], device=device)
+        self.groups = [BatchedIQL(obs_dim, act_dim, config, seeds[a:b], device=device, compile=compile)
                        for a, b in zip(bounds[:-1], bounds[1:])]
         self.slots = [(gi, j) for gi, grp in enumerate(self.groups) for j in range(grp.k)]
         self.bounds = bounds
