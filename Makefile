@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	# torch first, pinned to the CPU build, so nothing later pulls a CUDA build
 	$(VPY) -m pip install -q --upgrade pip
 	$(VPY) -m pip install -q torch==2.13.0
-	$(VPY) -m pip install -q -e '.[dev]'
+	$(VPY) -m pip install -q -e '.[dev,ray]'
 	@touch $(STAMP)
 
 venv: $(STAMP)

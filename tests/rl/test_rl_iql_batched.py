@@ -176,3 +176,22 @@ def test_evaluations_during_batched_training_match_the_single_runs(tmp_path):
             assert a["length_mean"] == b["length_mean"]
             assert a["return_mean"] == pytest.approx(b["return_mean"], rel=1e-3)
         assert batched[k].final == batched[k].evaluations[-1]
+
+
+@pytest.mark.slow
+def test_compiled_batched_update_matches_eager():
+    torch.set_num_threads(1)
+    ds = _dataset()
+    cfg = IQLConfig(**TINY)
+    base = transition_table(ds, cfg)
+    table = BatchedTable(base.table, torch.stack([torch.from_numpy(r)[base.rows] for r in _rewards(ds, 2)]),
+                         base.obs_dim, base.act_dim)
+    runs = []
+    for compile in (False, True):
+        bat, gens = BatchedIQL(base.obs_dim, base.act_dim, cfg, [0, 1], compile=compile), \
+            [torch.Generator().manual_seed(s) for s in (2, 3)]
+        for _ in range(20):
+            bat.update(table.sample(cfg.batch_size, gens))
+        runs.append(bat)
+    for k in range(2):
+        assert (_flat(runs[0].agent(k)) - _flat(runs[1].agent(k))).abs().max().item() < 1e-4

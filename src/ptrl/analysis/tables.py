@@ -34,6 +34,7 @@ class Summary:
     row: str
     column: str
     values: tuple[float, ...]
+    missing: int = 0  # runs of this cell that failed (the table marks the cell)
 
     @property
     def n(self) -> int:
@@ -49,11 +50,12 @@ class Summary:
         return float(np.std(self.values, ddof=1)) if self.n >= 2 else math.nan
 
     def format(self, digits: int = 1) -> str:
+        mark = f" ({self.missing} missing)" if self.missing else ""
         if not self.values:
-            return "–"
+            return "–" + mark
         if math.isnan(self.std):
-            return f"{self.mean:.{digits}f} ± n/a"
-        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+            return f"{self.mean:.{digits}f} ± n/a{mark}"
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}{mark}"
 
 
 def summarize(

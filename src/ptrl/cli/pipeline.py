@@ -45,6 +45,15 @@ def pipeline(
         bool, typer.Option("--report/--no-report", help="Write RUN_DIR/report.html at the end.")
     ] = True,
     device: Annotated[str, opt.device(" Default: the config's `device` (auto).")] = None,
+    executor: Annotated[
+        str, typer.Option(help="local (this machine: `workers` processes) or ray (a Ray cluster; pip install -e '.[ray]').")
+    ] = "local",
+    address: Annotated[
+        str, typer.Option(help="ray: a running cluster ('auto', or host:port); without it a local Ray is started.")
+    ] = None,
+    retries: Annotated[
+        int, typer.Option(help="Times a task whose process died (killed, out of memory, node lost) is run again.")
+    ] = 1,
 ) -> None:
     """Run dataset → queries → teacher → reward model → relabel → IQL → evaluate for every method × seed.
 
@@ -54,9 +63,16 @@ def pipeline(
     """
     from ptrl.pipeline import load_config
 
+    from ptrl.pipeline.executors import make_executor
+
     cfg = load_config(config, [*set_, *([f"device={json.dumps(device)}"] if device else [])])
     run_dir = out or Path("runs") / cfg.name
-    _run(cfg, run_dir, make_report)
+    ex = make_executor(executor, workers=cfg.workers, address=address, retries=retries,
+                       log=lambda m: typer.echo(m, err=True))
+    if cfg.sweep:
+        _run_sweep(cfg, run_dir, ex)
+        return
+    _run(cfg, run_dir, make_report, ex)
 
 
 def report(
@@ -114,11 +130,26 @@ def demo(
     _run(load_config(path, [*set_, *([f"device={json.dumps(device)}"] if device else [])]), out, True)
 
 
-def _run(cfg, run_dir: Path, make_report: bool) -> None:
+def _run_sweep(cfg, run_dir: Path, executor) -> None:
+    from ptrl.pipeline.sweep import run_sweep
+
+    t0 = time.perf_counter()
+    runs, table = run_sweep(cfg, run_dir, executor=executor, log=lambda m: typer.echo(m, err=True))
+    typer.echo("")
+    typer.echo(table)
+    typer.echo(f"{len(runs)} runs; table: {(Path(run_dir) / 'sweep.md').resolve()}; {time.perf_counter() - t0:.0f} s")
+    failed = sum(len(r.failures) for _, r in runs)
+    if failed:
+        typer.secho(f"{failed} (method, seed) runs failed; see each run's results.md, 'Missing runs'", err=True,
+                    fg=typer.colors.RED)
+        raise typer.Exit(1)
+
+
+def _run(cfg, run_dir: Path, make_report: bool, executor=None) -> None:
     from ptrl.pipeline import run_pipeline
 
     t0 = time.perf_counter()
-    result = run_pipeline(cfg, run_dir, log=lambda m: typer.echo(m, err=True))
+    result = run_pipeline(cfg, run_dir, log=lambda m: typer.echo(m, err=True), executor=executor)
     typer.echo("")
     typer.echo(result.table_markdown)
     typer.echo(
@@ -133,3 +164,8 @@ def _run(cfg, run_dir: Path, make_report: bool) -> None:
         path = write_report(run_dir, log=lambda m: typer.echo(m, err=True))
         typer.echo(f"report ({time.perf_counter() - t1:.0f} s): {path.resolve()}")
     typer.echo(f"total {time.perf_counter() - t0:.0f} s")
+    if result.failures:
+        for f in result.failures:
+            typer.secho(f"failed: {f['method']}/seed{f['seed']} in {f['stage']}: {f['error']} "
+                        f"(log: {Path(run_dir) / f['log']})", err=True, fg=typer.colors.RED)
+        raise typer.Exit(1)

@@ -8,7 +8,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import shutil
+import socket
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -110,6 +112,9 @@ class Stages:
                 shutil.rmtree(folder)
         folder.mkdir(parents=True, exist_ok=True)
         write_json_atomic(started, {"stage": name, "key": key, "started_at": now()})
+        with open(folder / "attempts.jsonl", "a") as f:  # one line per attempt at this key: retries show here
+            f.write(json.dumps({"started_at": now(), "resume": resume, "host": socket.gethostname(),
+                                "pid": os.getpid()}) + "\n")
         self.log(f"[{name}] {'resuming' if resume else 'running'}")
         return folder, resume
 

@@ -146,6 +146,9 @@ class PipelineConfig:
     iql: IQLStageConfig = dataclasses.field(default_factory=IQLStageConfig)
     evaluate: EvaluateConfig = dataclasses.field(default_factory=EvaluateConfig)
     report: ReportConfig = dataclasses.field(default_factory=ReportConfig)
+    # [sweep]: a grid over any keys, "dotted.key" = [values]; each combination is one run in
+    # RUN_DIR/sweep/<key=value,...>/ (`ptrl.pipeline.sweep`). Empty: one run.
+    sweep: dict[str, list[Any]] = dataclasses.field(default_factory=dict)
     base_dir: str = ""  # folder relative paths resolve against (the config file's); set by load_config
 
     def validate(self, file: str | Path | None = None) -> PipelineConfig:

@@ -1,35 +1,35 @@
 """Run a pipeline job: the shared stages once, then every (method, seed) chain, then the results table.
 
-Chains run in this process or in `workers` spawned processes (one torch thread each); either way each
-stage is skipped when its `done.json` key matches (`ptrl.pipeline.cache`), so a killed job resumes.
+The chains are tasks of an executor (`ptrl.pipeline.executors`): this process or `workers` spawned
+processes (one torch thread each), or a Ray cluster. Either way each stage is skipped when its
+`done.json` key matches (`ptrl.pipeline.cache`), so a killed job resumes, on either executor.
 With `iql.batched` (the default) the chains run up to their relabelled rewards, then every chain's
-IQL agent trains in one K-agent update in this process (`train_iql_batched`), then each is evaluated.
+IQL agent trains in one K-agent update (one task: `train_iql_batched`), then each is evaluated.
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
-import contextlib
 import csv
 import dataclasses
 import io
-import multiprocessing as mp
+import shutil
 import sys
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
-from ptrl.analysis.tables import summarize, to_csv, to_markdown
-from ptrl.envs.registry import get_task
+from ptrl.analysis.tables import Summary, summarize, to_csv, to_markdown
+from ptrl.device import resolve_device
 from ptrl.io import write_json_atomic, write_text_atomic
 from ptrl.layout import DatasetRef, RunLayout
 from ptrl.pipeline.cache import StageRecord, Stages, now
-from ptrl.pipeline.config import LEARNED_METHODS, PipelineConfig, config_from_dict
-from ptrl.pipeline.stages import (dataset_stage, evaluate_stage, iql_stage, iql_stages_batched, queries_stage,
-                                  relabel_stage, reward_stage, teacher_stage)
+from ptrl.pipeline.config import PipelineConfig
+from ptrl.pipeline.executors import Executor, LocalExecutor, Outcome, RayExecutor, Task
+from ptrl.pipeline.stages import dataset_stage, queries_stage, teacher_stage
+from ptrl.pipeline.tasks import chain_task, iql_task, tail_task
 
 __all__ = ["PipelineResult", "package_versions", "run_pipeline", "write_results_table"]
 
@@ -45,6 +45,7 @@ class PipelineResult:
     records: list[StageRecord]
     results: list[dict[str, Any]]
     table_markdown: str
+    failures: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # chains that did not finish
 
     @property
     def ran(self) -> list[str]:
@@ -55,23 +56,24 @@ class PipelineResult:
         return [r.stage for r in self.records if not r.ran]
 
 
-def run_pipeline(config: PipelineConfig, run_dir: str | Path, *,
-                 log: Callable[[str], None] | None = None) -> PipelineResult:
-    """Run (or resume) the whole job in `run_dir`; see the module docstring for what lands where."""
+def run_pipeline(config: PipelineConfig, run_dir: str | Path, *, log: Callable[[str], None] | None = None,
+                 executor: Executor | None = None) -> PipelineResult:
+    """Run (or resume) the whole job in `run_dir`; see the module docstring for what lands where.
+
+    `executor` runs the chains' tasks (default: `LocalExecutor(config.workers)`; `RayExecutor` for a
+    cluster). A chain that fails does not stop the others: its cells are marked missing in the
+    table and listed in `PipelineResult.failures` (and RUN_DIR/failures/)."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     stages = Stages(run_dir, log)
+    executor = executor or LocalExecutor(config.workers, log=log)
     _set_threads(config, parallel=False)
     write_json_atomic(RunLayout(run_dir).manifest, _run_manifest(config, fingerprints=None))
+    if isinstance(executor, RayExecutor):
+        executor.check_run_dir(run_dir)  # every node must see the run folder: fail now, not in a task
 
     ref, dataset_info = dataset_stage(config, stages)
-    cache: dict[str, Any] = {}
-
-    def dataset():
-        if "ds" not in cache:
-            cache["ds"] = ref.load()
-        return cache["ds"]
-
+    dataset = _loader(ref)
     queries_done = queries_stage(config, stages, ref, dataset)
     teacher_done = teacher_stage(config, stages, queries_done, dataset)
     fingerprints = {"dataset": ref.fingerprint, "dataset_path": ref.path, "dataset_summary": dataset_info,
@@ -79,74 +81,121 @@ def run_pipeline(config: PipelineConfig, run_dir: str | Path, *,
     write_json_atomic(RunLayout(run_dir).manifest, _run_manifest(config, fingerprints))
 
     jobs = [(m, s) for s in config.seeds for m in config.methods]
-    batched = config.iql.batched and len(jobs) > 1
-    heads = _run_chains(config, stages, run_dir, jobs, ref, teacher_done["key"], dataset,
-                        upto="relabel" if batched else "evaluate")
-    if batched:  # every chain's agent in one K-agent update, then the evaluations
-        with _threads_for_batched(config):
-            iql_dones = iql_stages_batched(config, stages, jobs, [h["relabel"] for h in heads], get_task(config.task),
-                                           dataset, progress=sys.stderr.isatty())
-        heads = [_chain_tail(config, stages, m, s, h, iql_done) for (m, s), h, iql_done in zip(jobs, heads, iql_dones)]
-    results = [h["record"] for h in heads]
-
-    table = write_results_table(run_dir, results)
+    chains = _Chains(config, run_dir, executor, stages, jobs, ref, teacher_done["key"])
+    if config.iql.batched and len(jobs) > 1:
+        chains.run_heads()
+        chains.run_batched_iql()
+        chains.run_tails()
+    else:
+        chains.run_whole()
+    results = chains.records()
+    failures = chains.write_failures()
+    table = write_results_table(run_dir, results, failures)
     write_json_atomic(RunLayout(run_dir).manifest, _run_manifest(config, fingerprints))
-    return PipelineResult(run_dir, stages.records, results, table)
+    return PipelineResult(run_dir, stages.records, results, table, failures)
 
 
-def _run_chains(config: PipelineConfig, stages: Stages, run_dir: Path, jobs: list[tuple[str, int]], ref: DatasetRef,
-                teacher_key: str, dataset: Callable[[], Any], upto: str) -> list[dict[str, Any]]:
-    """Every (method, seed) chain up to stage `upto`, here or in `config.workers` processes; in job order."""
-    if config.workers > 1 and len(jobs) > 1:
-        return _chains_in_pool(config, stages, run_dir, jobs, ref, teacher_key, upto)
-    return [_chain(config, stages, m, s, ref, teacher_key, dataset, progress=sys.stderr.isatty(), upto=upto)
-            for m, s in jobs]
+class _Chains:
+    """The (method, seed) chains of one run as executor tasks: heads (reward, relabel), the K-agent
+    IQL, tails (evaluation), or whole chains; failed chains drop out and are remembered."""
 
+    def __init__(self, config: PipelineConfig, run_dir: Path, executor: Executor, stages: Stages,
+                 jobs: list[tuple[str, int]], ref: DatasetRef, teacher_key: str) -> None:
+        self.config, self.run_dir, self.executor, self.stages = config, run_dir, executor, stages
+        self.jobs, self.ref, self.teacher_key = jobs, ref, teacher_key
+        self.config_dict = config.to_dict()
+        self.state: dict[tuple[str, int], dict[str, Any]] = {}
+        self.failed: dict[tuple[str, int], tuple[str, str]] = {}  # job → (stage group, error)
+        # one torch thread per chain when chains run side by side (a pool or a cluster)
+        self.threads = 1 if (config.workers > 1 or executor.name == "ray") else None
 
-def _chains_in_pool(config: PipelineConfig, stages: Stages, run_dir: Path, jobs: list[tuple[str, int]],
-                    ref: DatasetRef, teacher_key: str, upto: str) -> list[dict[str, Any]]:
-    config_dict = config.to_dict()
-    with cf.ProcessPoolExecutor(max_workers=min(config.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-        # The longest chains first (PT trains longest), so the last worker to finish is not a PT
-        # chain that started late; results keep the config's order.
-        order = sorted(range(len(jobs)), key=lambda i: _COST_RANK.get(jobs[i][0], 0), reverse=True)
-        futures: list[Any] = [None] * len(jobs)
-        for i in order:
-            m, s = jobs[i]
-            futures[i] = pool.submit(_chain_in_worker, config_dict, str(run_dir), m, s, ref, teacher_key, upto)
-        # Workers draw no bars of their own (several processes would fight over one line); one
-        # bar here counts finished (method, seed) chains, and each stage logs when it starts and ends.
-        bar = _bar(len(futures), "chains")
-        try:
-            for fut in cf.as_completed(futures):
-                fut.result()
-                if bar is not None:
-                    bar.update(1)
-        except BaseException:
-            for fut in futures:  # chains not started yet are dropped; running ones finish their stage
-                fut.cancel()
-            raise
-        finally:
-            if bar is not None:
-                bar.close()
+    def _ordered(self) -> list[tuple[str, int]]:
+        """Live jobs, longest first (PT trains longest), so the last task to finish started early."""
+        live = [j for j in self.jobs if j not in self.failed]
+        return sorted(live, key=lambda j: _COST_RANK.get(j[0], 0), reverse=True)
+
+    def _absorb(self, group: str, order: list[tuple[str, int]], outcomes: list[Outcome], key: str) -> None:
+        for job, out in zip(order, outcomes):
+            if out.ok:
+                records, value = out.value
+                self.stages.records.extend(records)
+                self.state.setdefault(job, {}).update(value if key == "head" else {key: value})
+            else:
+                self.failed[job] = (group, out.error or "failed")
+
+    def run_heads(self, upto: str = "relabel") -> None:
+        order = self._ordered()
+        tasks = [Task(f"{m}/seed{s}", chain_task, (self.config_dict, str(self.run_dir), m, s, self.ref,
+                                                   self.teacher_key, upto, self.threads)) for m, s in order]
+        self._absorb("chain" if upto == "evaluate" else "reward/relabel", order,
+                     self.executor.run(tasks, "chains"), "head")
+
+    def run_whole(self) -> None:
+        self.run_heads(upto="evaluate")
+
+    def run_batched_iql(self) -> None:
+        order = [j for j in self.jobs if j not in self.failed]
+        if not order:
+            return
+        cfg = self.config
+        cuda = resolve_device(cfg.device).type == "cuda"
+        threads = cfg.torch_threads or (cfg.workers if cfg.workers > 1 else torch.get_num_threads())
+        task = Task(f"iql ×{len(order)}", iql_task, (self.config_dict, str(self.run_dir), order,
+                                                     [self.state[j]["relabel"] for j in order], self.ref, threads),
+                    cpus=1 if cuda else threads, gpus=1 if cuda else 0)
+        (out,) = self.executor.run([task], "iql")
+        if out.ok:
+            records, dones = out.value
+            self.stages.records.extend(records)
+            for job, done in zip(order, dones):
+                self.state[job]["iql"] = done
+        else:
+            for job in order:
+                self.failed[job] = ("iql", out.error or "failed")
+
+    def run_tails(self) -> None:
+        order = [j for j in self.jobs if j not in self.failed]
+        tasks = [Task(f"{m}/seed{s} evaluate", tail_task, (self.config_dict, str(self.run_dir), m, s,
+                                                          self.state[(m, s)], self.state[(m, s)]["iql"]))
+                 for m, s in order]
+        self._absorb("evaluate", order, self.executor.run(tasks, "evaluations"), "head")
+
+    def records(self) -> list[dict[str, Any]]:
+        """Table rows in the config's order; a failed chain's row has no numbers."""
         out = []
-        for fut in futures:
-            records, head = fut.result()
-            stages.records.extend(records)
-            out.append(head)
+        for m, s in self.jobs:
+            if (m, s) in self.failed:
+                out.append({"task": self.config.task, "method": m, "seed": s, "run": f"{m}/seed{s}",
+                            "normalized_score": None, "return": None, "heldout_accuracy": None,
+                            "iql_steps": self.config.iql.steps, "failed": self.failed[(m, s)][0]})
+            else:
+                out.append(self.state[(m, s)]["record"])
+        return out
+
+    def write_failures(self) -> list[dict[str, Any]]:
+        """RUN_DIR/failures/<method>-seed<k>.log for each failed chain (its last error); the list."""
+        folder = self.run_dir / "failures"
+        out = []
+        for (m, s), (group, error) in self.failed.items():
+            log_file = folder / f"{m}-seed{s}.log"
+            folder.mkdir(exist_ok=True)
+            write_text_atomic(log_file, error)
+            out.append({"method": m, "seed": s, "stage": group, "log": str(log_file.relative_to(self.run_dir)),
+                        "error": error.strip().splitlines()[-1] if error.strip() else ""})
+        if not out and folder.exists():
+            shutil.rmtree(folder)  # an earlier attempt's failures, now resolved
         return out
 
 
-@contextlib.contextmanager
-def _threads_for_batched(config: PipelineConfig) -> Iterator[None]:
-    """The K-agent IQL runs in this process: give it the cores the workers had (one group per thread)."""
-    before = torch.get_num_threads()
-    n = config.torch_threads or (config.workers if config.workers > 1 else before)
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
+def _loader(ref: DatasetRef) -> Callable[[], Any]:
+    cache: dict[str, Any] = {}
+
+    def dataset() -> Any:
+        if "ds" not in cache:
+            cache["ds"] = ref.load()
+        return cache["ds"]
+
+    return dataset
 
 
 def _set_threads(config: PipelineConfig, parallel: bool) -> None:
@@ -155,71 +204,23 @@ def _set_threads(config: PipelineConfig, parallel: bool) -> None:
         torch.set_num_threads(n)
 
 
-def _chain_in_worker(config_dict: dict[str, Any], run_dir: str, method: str, seed: int, ref: DatasetRef,
-                     teacher_key: str, upto: str) -> tuple[list[StageRecord], dict[str, Any]]:
-    """One (method, seed) chain in a worker process (spawned: it rebuilds everything it needs)."""
-    config = config_from_dict({k: v for k, v in config_dict.items() if k != "base_dir"})
-    config.base_dir = config_dict.get("base_dir", "")
-    _set_threads(config, parallel=True)
-    stages = Stages(Path(run_dir), log=lambda msg: print(f"{msg}", file=sys.stderr, flush=True))
-    cache: dict[str, Any] = {}
+def write_results_table(run_dir: str | Path, results: Sequence[Mapping[str, Any]],
+                        failures: Sequence[Mapping[str, Any]] = ()) -> str:
+    """results.md (Table-1 layout: D4RL-normalised score, raw return, held-out accuracy) and results.csv.
 
-    def dataset():
-        if "ds" not in cache:
-            cache["ds"] = ref.load()
-        return cache["ds"]
-
-    head = _chain(config, stages, method, seed, ref, teacher_key, dataset, progress=False, upto=upto)
-    return stages.records, head
-
-
-def _bar(total: int, desc: str) -> Any:
-    if not sys.stderr.isatty():
-        return None
-    return tqdm(total=total, desc=desc, unit="chain", dynamic_ncols=True)
-
-
-def _chain(config: PipelineConfig, stages: Stages, method: str, seed: int, ref: DatasetRef,
-           teacher_key: str, dataset: Callable[[], Any], progress: bool = False,
-           upto: str = "evaluate") -> dict[str, Any]:
-    """reward → relabel (→ IQL → evaluate, unless `upto="relabel"`) for one method and seed.
-
-    Returns the chain's stage results so far: {"reward", "relabel"} and, when run to the end,
-    "record" (the table row)."""
-    task = get_task(config.task)
-    reward_done = None
-    if method in LEARNED_METHODS:
-        reward_done = reward_stage(config, stages, method, seed, teacher_key, dataset, progress)
-    head = {"reward": reward_done, "relabel": relabel_stage(config, stages, method, seed, ref, reward_done, task,
-                                                            dataset)}
-    if upto == "relabel":
-        return head
-    iql_done = iql_stage(config, stages, method, seed, head["relabel"], task, dataset, progress)
-    return _chain_tail(config, stages, method, seed, head, iql_done)
-
-
-def _chain_tail(config: PipelineConfig, stages: Stages, method: str, seed: int, head: Mapping[str, Any],
-                iql_done: Mapping[str, Any]) -> dict[str, Any]:
-    """The final evaluation of a chain whose agent is trained, and its table row."""
-    eval_done = evaluate_stage(config, stages, method, seed, iql_done, get_task(config.task))
-    info, reward_done = eval_done["info"], head["reward"]
-    record = {"task": config.task, "method": method, "seed": seed, "run": f"{method}/seed{seed}",
-              "normalized_score": info.get("normalized_mean"), "return": info.get("return_mean"),
-              "heldout_accuracy": None if reward_done is None else reward_done["info"].get("heldout_accuracy"),
-              "iql_steps": config.iql.steps}
-    return {**head, "record": record}
-
-
-def write_results_table(run_dir: str | Path, results: Sequence[Mapping[str, Any]]) -> str:
-    """results.md (Table-1 layout: D4RL-normalised score, raw return, held-out accuracy) and results.csv."""
+    Cells with failed runs say how many are missing, and a last section lists them with their logs."""
     layout = RunLayout(run_dir)
-    score = summarize(results, "normalized_score")
-    raw = summarize(results, "return")
+    score = _mark_missing(summarize(results, "normalized_score"), results)
+    raw = _mark_missing(summarize(results, "return"), results)
     acc = summarize([r for r in results if r.get("heldout_accuracy") is not None], "heldout_accuracy")
     md = ["## D4RL-normalised score (final evaluation)", "", to_markdown(score), "## Raw return", "",
           to_markdown(raw)]
     if acc:
         md += ["## Preference accuracy on held-out queries", "", to_markdown(acc, digits=3)]
+    if failures:
+        md += ["## Missing runs", "", "| method | seed | failed in | log | last line |", "|---|---|---|---|---|"]
+        md += [f"| {f['method']} | {f['seed']} | {f['stage']} | {f['log']} | {f['error']} |" for f in failures]
+        md.append("")
     text = "\n".join(md)
     write_text_atomic(layout.results_md, text)
     write_text_atomic(layout.results_csv, to_csv(score, "normalized_score"))
@@ -227,8 +228,14 @@ def write_results_table(run_dir: str | Path, results: Sequence[Mapping[str, Any]
     return text
 
 
+def _mark_missing(summaries: list[Summary], results: Sequence[Mapping[str, Any]]) -> list[Summary]:
+    missing = Counter((str(r["task"]), str(r["method"])) for r in results if r.get("failed"))
+    out = [dataclasses.replace(s, missing=missing.pop((s.row, s.column), 0)) for s in summaries]
+    return out + [Summary(row, column, (), missing=n) for (row, column), n in missing.items()]
+
+
 def _records_csv(results: Sequence[Mapping[str, Any]]) -> str:
-    keys = ["task", "method", "seed", "normalized_score", "return", "heldout_accuracy", "iql_steps"]
+    keys = ["task", "method", "seed", "normalized_score", "return", "heldout_accuracy", "iql_steps", "failed"]
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=keys, extrasaction="ignore", lineterminator="\n")
     w.writeheader()

@@ -94,7 +94,7 @@ def train_iql(
         resumed_from = agent.step
         _truncate_logs(out, agent.step)
         log.info("resuming IQL from step %d (%s)", agent.step, ckpt_path)
-    elif not resume:
+    else:  # nothing to continue from: logs here are an earlier attempt's, killed before its first checkpoint
         for name in ("train.jsonl", "eval.jsonl", "eval.csv"):
             (out / name).unlink(missing_ok=True)
     log.info("IQL precision: %s%s", agent.precision, " (auto)" if config.precision == "auto" else "")

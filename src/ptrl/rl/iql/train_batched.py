@@ -185,7 +185,7 @@ class _Agents:
                 self.evaluations[i] = list(state["evaluations"])
                 self.batched.step = self.resumed_from = single.step
                 _truncate_logs(out, single.step)
-            elif not resume:
+            else:  # nothing to continue from: an earlier attempt's logs (killed before its first checkpoint)
                 for name in ("train.jsonl", "eval.jsonl", "eval.csv"):
                     (out / name).unlink(missing_ok=True)
         if self.resumed_from:

@@ -1,0 +1,107 @@
+"""The pipeline's units of work, as functions an executor can run in any process that sees the run folder.
+
+Each takes the config as a plain dict (picklable, rebuilt in the worker), the run folder and what it
+works on, runs its stages through the stage cache (so a task run twice does nothing twice), and
+returns `(stage records, value)`. `log` is the driver's when the task runs in its process; a worker's
+lines go to its stderr, which Ray forwards to the driver.
+"""
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ptrl.envs.registry import get_task
+from ptrl.layout import DatasetRef
+from ptrl.pipeline.cache import StageRecord, Stages
+from ptrl.pipeline.config import LEARNED_METHODS, PipelineConfig, config_from_dict
+from ptrl.pipeline.stages import evaluate_stage, iql_stage, iql_stages_batched, relabel_stage, reward_stage
+
+__all__ = ["chain", "chain_tail", "chain_task", "iql_task", "tail_task"]
+
+Log = Callable[[str], None] | None
+
+
+def _context(config_dict: Mapping[str, Any], run_dir: str, log: Log, threads: int | None = None
+             ) -> tuple[PipelineConfig, Stages]:
+    config = config_from_dict({k: v for k, v in config_dict.items() if k != "base_dir"})
+    config.base_dir = config_dict.get("base_dir", "")
+    if threads:
+        torch.set_num_threads(int(threads))
+    return config, Stages(Path(run_dir), log or (lambda msg: print(msg, file=sys.stderr, flush=True)))
+
+
+def _loader(ref: DatasetRef) -> Callable[[], Any]:
+    cache: dict[str, Any] = {}
+
+    def dataset() -> Any:
+        if "ds" not in cache:
+            cache["ds"] = ref.load()
+        return cache["ds"]
+
+    return dataset
+
+
+def chain_task(config_dict: Mapping[str, Any], run_dir: str, method: str, seed: int, ref: DatasetRef,
+               teacher_key: str, upto: str, threads: int | None = None, log: Log = None
+               ) -> tuple[list[StageRecord], dict[str, Any]]:
+    """One (method, seed) chain up to `upto` ("relabel" or "evaluate")."""
+    config, stages = _context(config_dict, run_dir, log, threads)
+    head = chain(config, stages, method, seed, ref, teacher_key, _loader(ref), progress=False, upto=upto)
+    return stages.records, head
+
+
+def iql_task(config_dict: Mapping[str, Any], run_dir: str, jobs: Sequence[tuple[str, int]],
+             relabel_dones: Sequence[Mapping[str, Any]], ref: DatasetRef, threads: int | None = None,
+             log: Log = None) -> tuple[list[StageRecord], list[dict[str, Any]]]:
+    """The IQL stages of `jobs`, trained as one K-agent update with `threads` torch threads."""
+    config, stages = _context(config_dict, run_dir, log)
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(threads or before))
+    try:
+        dones = iql_stages_batched(config, stages, list(jobs), list(relabel_dones), get_task(config.task),
+                                   _loader(ref), progress=log is not None and sys.stderr.isatty())
+    finally:
+        torch.set_num_threads(before)
+    return stages.records, dones
+
+
+def tail_task(config_dict: Mapping[str, Any], run_dir: str, method: str, seed: int, head: Mapping[str, Any],
+              iql_done: Mapping[str, Any], log: Log = None) -> tuple[list[StageRecord], dict[str, Any]]:
+    """The final evaluation of a chain whose agent is trained, and its table row."""
+    config, stages = _context(config_dict, run_dir, log)
+    return stages.records, chain_tail(config, stages, method, seed, head, iql_done)
+
+
+def chain(config: PipelineConfig, stages: Stages, method: str, seed: int, ref: DatasetRef,
+          teacher_key: str, dataset: Callable[[], Any], progress: bool = False,
+          upto: str = "evaluate") -> dict[str, Any]:
+    """reward → relabel (→ IQL → evaluate, unless `upto="relabel"`) for one method and seed.
+
+    Returns the chain's stage results so far: {"reward", "relabel"} and, when run to the end,
+    "record" (the table row)."""
+    task = get_task(config.task)
+    reward_done = None
+    if method in LEARNED_METHODS:
+        reward_done = reward_stage(config, stages, method, seed, teacher_key, dataset, progress)
+    head = {"reward": reward_done, "relabel": relabel_stage(config, stages, method, seed, ref, reward_done, task,
+                                                            dataset)}
+    if upto == "relabel":
+        return head
+    iql_done = iql_stage(config, stages, method, seed, head["relabel"], task, dataset, progress)
+    return chain_tail(config, stages, method, seed, head, iql_done)
+
+
+def chain_tail(config: PipelineConfig, stages: Stages, method: str, seed: int, head: Mapping[str, Any],
+               iql_done: Mapping[str, Any]) -> dict[str, Any]:
+    """The final evaluation of a chain whose agent is trained, and its table row."""
+    eval_done = evaluate_stage(config, stages, method, seed, iql_done, get_task(config.task))
+    info, reward_done = eval_done["info"], head["reward"]
+    record = {"task": config.task, "method": method, "seed": seed, "run": f"{method}/seed{seed}",
+              "normalized_score": info.get("normalized_mean"), "return": info.get("return_mean"),
+              "heldout_accuracy": None if reward_done is None else reward_done["info"].get("heldout_accuracy"),
+              "iql_steps": config.iql.steps}
+    return {**head, "record": record}
