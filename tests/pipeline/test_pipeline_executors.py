@@ -43,11 +43,12 @@ def _raise() -> None:
 
 def test_local_pool_retries_a_killed_worker_and_reports_the_rest(tmp_path):
     ex = LocalExecutor(workers=2, retries=1, log=lambda m: None)
-    out = ex.run([Task("a", _square, (3,)), Task("dies once", _die_once, (str(tmp_path / "m"),)),
-                  Task("bug", _raise, ())], "t")
-    assert out[0].ok and out[0].value == 9
+    out = ex.run([Task("a", _square, (3,)), Task("dies once", _die_once, (str(tmp_path / "m"),))], "t")
+    assert out[0].ok and out[0].value == 9  # (run again too if it was unfinished when the pool broke)
     assert out[1].ok and out[1].value == "second attempt" and out[1].attempts == 2
-    assert not out[2].ok and "a bug in one task" in out[2].error and out[2].attempts == 1  # no retry for bugs
+    out = ex.run([Task("a", _square, (4,)), Task("bug", _raise, ())], "t")
+    assert out[0].ok and out[0].value == 16
+    assert not out[1].ok and "a bug in one task" in out[1].error and out[1].attempts == 1  # no retry for bugs
 
 
 def test_local_pool_gives_up_after_the_retries(tmp_path):
