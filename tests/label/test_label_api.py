@@ -41,8 +41,11 @@ def test_page_without_login_shows_login_and_login_link_sets_cookie(label_env):
     r = c.get("/")
     assert r.status_code == 401 and "Log in" in r.text
     r = c.get(f"/login?token={label_env.tokens['alice']}", follow_redirects=False)
+    assert r.status_code == 200 and "set-cookie" not in r.headers  # the link only posts itself (login.js)
+    assert 'id="exchange"' in r.text and "/static/login.js" in r.text
+    r = c.post("/login", data={"token": label_env.tokens["alice"]}, follow_redirects=False)
     assert r.status_code == 303 and r.headers["location"] == "/"
-    assert "httponly" in r.headers["set-cookie"].lower()
+    assert "httponly" in r.headers["set-cookie"].lower() and "max-age=604800" in r.headers["set-cookie"].lower()
     r = c.get("/")  # the TestClient keeps the cookie
     assert r.status_code == 200 and "pick the better one" in r.text and "Left better" in r.text
     assert c.get("/api/next").status_code == 200  # cookie auth works for the API

@@ -90,7 +90,8 @@ def test_browser_plays_both_videos_and_labels_by_keyboard(live_server):
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(f"{base}/login?token={live_server['token']}", timeout=30_000)
-            assert page.url == f"{base}/"
+            page.wait_for_url(f"{base}/", timeout=30_000)  # the link posted itself and left no token in the URL
+            assert "token" not in page.url and not any("token=" in e for e in page.evaluate("[location.href]"))
             page.wait_for_function(BOTH_READY, timeout=120_000)  # first clips render on demand
             page.keyboard.press("r")  # replay from the start; both clips advance
             page.wait_for_function(BOTH_PLAYING, timeout=20_000)
@@ -124,7 +125,7 @@ def test_browser_plays_both_videos_and_labels_by_keyboard(live_server):
             admin = browser.new_context().new_page()
             admin.on("pageerror", lambda e: errors.append(str(e)))
             admin.goto(f"{base}/login?token={live_server['admin']}", timeout=30_000)
-            assert admin.url == f"{base}/admin"
+            admin.wait_for_url(f"{base}/admin", timeout=30_000)
             admin.wait_for_function("() => document.querySelectorAll('#teach tbody tr').length >= 1", timeout=60_000)
             rows = admin.eval_on_selector_all("#progress tbody tr", "rs => rs.map(r => r.innerText)")
             assert any(r.startswith("alice\t3") for r in rows), rows

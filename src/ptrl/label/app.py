@@ -18,6 +18,7 @@ from fastapi.staticfiles import StaticFiles
 
 from ptrl.label.context import COOKIE, HERE, AppConfig, AppContext
 from ptrl.label.db import Database
+from ptrl.label.guard import RequestGuard
 from ptrl.label.routes.admin import admin_router
 from ptrl.label.routes.annotator import annotator_router
 from ptrl.label.routes.pages import pages_router
@@ -30,24 +31,30 @@ log = logging.getLogger("ptrl.label")
 
 _SECURITY_HEADERS = {
     "X-Content-Type-Options": "nosniff",
-    "Referrer-Policy": "no-referrer",  # /login?token= must not leak
+    # same-origin: our own form posts keep their Origin (no-referrer makes it "null"); other sites get nothing
+    "Referrer-Policy": "same-origin",
     "X-Frame-Options": "DENY",
     "Content-Security-Policy": "default-src 'self'; media-src 'self'; img-src 'self' data:; frame-ancestors 'none'",
 }
 
 
+def _short(value: object, n: int = 60) -> str:
+    """repr of what the client sent, cut to `n` characters (an error never echoes a large input)."""
+    text = repr(value)
+    return text if len(text) <= n else text[:n] + f"… ({len(text)} characters)"
+
+
 def _validation_message(exc: RequestValidationError) -> str:
     parts = []
-    for e in exc.errors():
-        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body") or "body"
-        found = e.get("input")
-        msg = e.get("msg", "invalid")
+    for e in exc.errors()[:5]:
+        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")[:80] or "body"
+        msg = str(e.get("msg", "invalid"))[:200]
         if e.get("type") == "json_invalid":
             parts.append("request body is not valid JSON")
         elif e.get("type") == "missing":
             parts.append(f"{loc}: field required")
         else:
-            parts.append(f"{loc}: {msg} (found {found!r})")
+            parts.append(f"{loc}: {msg} (found {_short(e.get('input'))})")
     return "; ".join(parts) or "invalid request"
 
 
@@ -102,5 +109,6 @@ def create_app(db: Database, project: ProjectInfo, videos: VideoSource | None, *
 
     for router in (pages_router(ctx), annotator_router(ctx), admin_router(ctx)):
         app.include_router(router)
+    app.add_middleware(RequestGuard, cookie=COOKIE, allowed_hosts=ctx.cfg.allowed_hosts)  # outermost: first to see
     app.state.ctx = ctx  # tests and tools reach the server's state here
     return app

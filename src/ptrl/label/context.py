@@ -30,6 +30,8 @@ class AppConfig:
     autosave_s: float = 60.0  # seconds between autosaves of prefs_out when labels changed (0: off)
     teacher: str = "oracle"  # default scripted teacher on the admin page (ptrl.teachers.make_teacher)
     secure_cookie: bool = False  # set True behind https
+    cookie_days: float = 7.0  # the login cookie's lifetime; renewed on every page an annotator opens
+    allowed_hosts: tuple[str, ...] | None = None  # Host headers answered (None: any; `ptrl serve` sets it)
 
 
 @dataclasses.dataclass
@@ -48,13 +50,15 @@ class AppContext:
     teacher_cache: dict[str, dict[int, float]] = dataclasses.field(default_factory=dict)
     stop: threading.Event = dataclasses.field(default_factory=threading.Event)
 
-    def save_export(self) -> dict | None:
-        """Write prefs_out now (None when the server has no prefs_out)."""
+    def save_export(self, majority: bool | None = None) -> dict | None:
+        """Write prefs_out now (None when the server has no prefs_out); `majority` overrides the
+        server's setting for this export only."""
         if self.cfg.prefs_out is None:
             return None
-        prefs = write_export(self.db, self.project.id, self.cfg.prefs_out, majority=self.cfg.majority)
+        use = self.cfg.majority if majority is None else bool(majority)
+        prefs = write_export(self.db, self.project.id, self.cfg.prefs_out, majority=use)
         self.dirty = False
-        return {"path": str(self.cfg.prefs_out), "rows": int(len(prefs.labels)), "majority": self.cfg.majority}
+        return {"path": str(self.cfg.prefs_out), "rows": int(len(prefs.labels)), "majority": use}
 
     # -------------------------------------------------------------- auth
     def page_user(self, request: Request) -> AnnotatorInfo | None:

@@ -21,18 +21,18 @@ from ptrl.teachers import make_teacher
 
 
 class ExportIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # "yes" is not true
     majority: bool | None = None
 
 
 class ReleaseIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     annotator: str = Field(max_length=64)
 
 
 class AnnotatorIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    name: str = Field(pattern=store.NAME_RE.pattern)
+    model_config = ConfigDict(extra="forbid", strict=True)
+    name: str = Field(max_length=80)  # checked (stripped, pattern, case-insensitive) by store.add_annotator
     admin: bool = False
 
 
@@ -77,12 +77,11 @@ def admin_router(ctx: AppContext) -> APIRouter:
 
     @router.post("/export")
     def export_now(_who: Admin, body: ExportIn | None = None) -> dict:
-        """Write the PreferenceSet to the server's --prefs-out now."""
+        """Write the PreferenceSet to the server's --prefs-out now; `majority` applies to this export
+        only (the autosave keeps the server's --majority setting)."""
         if cfg.prefs_out is None:
             raise HTTPException(409, "this server has no --prefs-out path")
-        if body is not None and body.majority is not None:
-            cfg.majority = body.majority
-        return ctx.save_export()
+        return ctx.save_export(majority=None if body is None else body.majority)
 
     @router.get("/annotators")
     def annotators(_who: Admin) -> dict:
@@ -95,7 +94,7 @@ def admin_router(ctx: AppContext) -> APIRouter:
             info, token = store.add_annotator(db, body.name, admin=body.admin,
                                               projects=() if body.admin else (project.name,))
         except PtrlError as exc:
-            raise HTTPException(409, str(exc)) from None
+            raise HTTPException(409, str(exc)[:300]) from None
         return {"annotator": dataclasses.asdict(info), "token": token, "login": f"/login?token={token}"}
 
     @router.post("/release")

@@ -2,6 +2,7 @@
 # No `from __future__ import annotations`: FastAPI reads the route annotations at run time.
 
 import dataclasses
+import logging
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Path as PathParam
@@ -13,18 +14,22 @@ from ptrl.label import store
 from ptrl.label.context import AppContext
 from ptrl.label.videos import AHEAD
 
+log = logging.getLogger("ptrl.label")
+
 _REQUEST_ID = dict(default=None, min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+MAX_ID = 2**31 - 1  # ids are database integers: anything larger is a client error, never an overflow
 
 
 class LabelIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    query_id: int = Field(ge=1)
+    # strict: `true` is not query 1, "4" and 4.0 are not 4, and the choice is exactly one of four words
+    model_config = ConfigDict(extra="forbid", strict=True)
+    query_id: int = Field(ge=1, le=MAX_ID)
     choice: Literal["left", "right", "equal", "skip"]
     request_id: str | None = Field(**_REQUEST_ID)
 
 
 class UndoIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     request_id: str | None = Field(**_REQUEST_ID)
 
 
@@ -75,7 +80,7 @@ def annotator_router(ctx: AppContext) -> APIRouter:
         return {"labels": store.own_labels(db, project.id, who.id)}
 
     @router.get("/videos/{query_id}/{side}")
-    def video(who: Who, query_id: Annotated[int, PathParam(ge=1)],
+    def video(who: Who, query_id: Annotated[int, PathParam(ge=1, le=MAX_ID)],
               side: Annotated[int, PathParam(ge=0, le=1, description="0 = left (first) segment, 1 = right")]):
         """The mp4 of one side of a query in the caller's queue (ids only; paths never come from clients)."""
         _idx, s0, s1 = store.query_for(db, project.id, who.id, query_id)
@@ -83,8 +88,11 @@ def annotator_router(ctx: AppContext) -> APIRouter:
             raise HTTPException(503, "this server was started without a video source")
         try:
             path = ctx.renderer.get(s1 if side else s0, project.segment_length)
-        except PtrlError as exc:
-            raise HTTPException(500, f"could not render segment: {exc}") from None
+            if not path.is_file():  # (resolved inside the server's folder by the renderer)
+                raise OSError("not a regular file")
+        except (PtrlError, OSError) as exc:
+            log.warning("video of query %d side %d unavailable: %s", query_id, side, exc)  # paths stay in the log
+            raise HTTPException(404, "this video is not available; the admin's log says why") from None
         return FileResponse(path, media_type="video/mp4", headers={"Cache-Control": "private, max-age=3600"})
 
     return router
