@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 import pytest
+from test_pipeline_run import tiny_config, tiny_dataset  # noqa: I001  (tests/pipeline is on sys.path)
 
 from ptrl.errors import ConfigError
 from ptrl.pipeline import run_pipeline
@@ -16,8 +17,6 @@ from ptrl.pipeline.config import config_from_dict
 from ptrl.pipeline.executors import LocalExecutor, Task, make_executor
 from ptrl.pipeline.run import write_results_table
 from ptrl.pipeline.sweep import expand_sweep, run_sweep
-
-from test_pipeline_run import tiny_config, tiny_dataset  # noqa: I001  (tests/pipeline is on sys.path)
 
 
 # ----------------------------------------------------------------------------- tasks for the local pool

@@ -62,7 +62,6 @@ def pipeline(
     The results table (mean ± std over seeds) lands in RUN_DIR/results.md and results.csv.
     """
     from ptrl.pipeline import load_config
-
     from ptrl.pipeline.executors import make_executor
 
     cfg = load_config(config, [*set_, *([f"device={json.dumps(device)}"] if device else [])])

@@ -37,6 +37,9 @@ def register(app: typer.Typer) -> None:
         instructions: Annotated[Optional[Path], typer.Option(help="Text file with your own instructions for the annotators.")] = None,
         teacher: Annotated[str, typer.Option(help="Scripted teacher the admin page compares humans with.")] = "oracle",
         majority: Annotated[bool, typer.Option(help="Export one majority label per query instead of one row per label.")] = False,
+        allow_remote: Annotated[bool, typer.Option("--allow-remote", help="Allow --host beyond this machine (prints a warning; use TLS).")] = False,
+        secure_cookie: Annotated[bool, typer.Option("--secure-cookie", help="Send the login cookie over https only (behind a TLS proxy).")] = False,
+        public_host: Annotated[Optional[list[str]], typer.Option("--public-host", help="A Host name people reach the server by (repeatable); others get 400.")] = None,
     ) -> None:
         """Start the labelling server (when no subcommand is given)."""
         if ctx.invoked_subcommand is not None:
@@ -49,7 +52,8 @@ def register(app: typer.Typer) -> None:
 
         serve(ServeConfig(dataset=dataset, queries=queries, prefs_out=prefs_out, task=task, db=db, k=k, host=host,
                           port=port, cache=cache, videos_from=videos_from, video_size=video_size, project=project,
-                          instructions=instructions, teacher=teacher, majority=majority))
+                          instructions=instructions, teacher=teacher, majority=majority, allow_remote=allow_remote,
+                          secure_cookie=secure_cookie, public_hosts=tuple(public_host or ())))
 
     @serve_app.command("add-annotator")
     def add_annotator(
@@ -78,6 +82,46 @@ def register(app: typer.Typer) -> None:
         _info, token = store.add_annotator(Database(db), name, admin=True)
         typer.echo(f"admin {name}: token {token}")
         typer.echo(f"login link: http://HOST:PORT/login?token={token}")
+
+    @serve_app.command("revoke")
+    def revoke(
+        name: Annotated[str, typer.Argument(help="Annotator whose token stops working now.")],
+        db: Annotated[str, typer.Option(help=DB_HELP)] = DEFAULT_DB,
+    ) -> None:
+        """Revoke an annotator's token (their labels stay); `rotate` gives them a new one."""
+        from ptrl.label import store
+        from ptrl.label.db import Database
+
+        store.rotate_token(Database(db), name, issue=False)
+        typer.echo(f"revoked {name}'s token; their labels are kept (`ptrl serve rotate {name}` issues a new one)")
+
+    @serve_app.command("rotate")
+    def rotate(
+        name: Annotated[str, typer.Argument(help="Annotator who gets a new token (the old one stops working).")],
+        db: Annotated[str, typer.Option(help=DB_HELP)] = DEFAULT_DB,
+    ) -> None:
+        """Issue a new token for an annotator; the old one stops working."""
+        from ptrl.label import store
+        from ptrl.label.db import Database
+
+        token = store.rotate_token(Database(db), name, issue=True)
+        typer.echo(f"{name}: new token {token}")
+        typer.echo(f"login link: http://HOST:PORT/login?token={token}")
+
+    @serve_app.command("delete-annotator")
+    def delete_annotator(
+        name: Annotated[str, typer.Argument(help="Annotator to delete, with their labels and queue.")],
+        db: Annotated[str, typer.Option(help=DB_HELP)] = DEFAULT_DB,
+        yes: Annotated[bool, typer.Option("--yes", help="Do not ask.")] = False,
+    ) -> None:
+        """Delete an annotator and everything they labelled (export first if you want to keep it)."""
+        from ptrl.label import store
+        from ptrl.label.db import Database
+
+        if not yes:
+            typer.confirm(f"delete {name} and all their labels?", abort=True)
+        n = store.delete_annotator(Database(db), name)
+        typer.echo(f"deleted {name} and their {n} labels")
 
     @serve_app.command("release")
     def release(

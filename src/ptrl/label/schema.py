@@ -119,6 +119,18 @@ class Label(Base):
     created_at: Mapped[float] = mapped_column(Float, default=_now)
 
 
+class LabelHistory(Base):
+    """A label's earlier choice, kept when a new choice replaces it, so undo can restore it."""
+
+    __tablename__ = "label_history"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    annotator_id: Mapped[int] = mapped_column(ForeignKey("annotators.id", ondelete="CASCADE"), index=True)
+    query_id: Mapped[int] = mapped_column(ForeignKey("queries.id", ondelete="CASCADE"))
+    value: Mapped[float] = mapped_column(Float)
+    seq: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[float] = mapped_column(Float)
+
+
 class RequestRecord(Base):
     """A client request id already applied, with the answer it got (idempotent retries)."""
 

@@ -45,6 +45,9 @@ class ServeConfig:
     prefetch: int = 3
     majority: bool = False
     autosave_s: float = 60.0
+    allow_remote: bool = False  # listen on a non-loopback address (a team); docs/labelling.md, "For a team"
+    secure_cookie: bool = False  # the login cookie only over https (behind a TLS reverse proxy)
+    public_hosts: tuple[str, ...] = ()  # Host names the server answers to besides its own address
 
 
 def prepare(cfg: ServeConfig) -> tuple[Database, store.ProjectInfo, VideoSource, object, str | None]:
@@ -76,12 +79,32 @@ def prepare(cfg: ServeConfig) -> tuple[Database, store.ProjectInfo, VideoSource,
     return db, project, videos, dataset, admin_token
 
 
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def check_host(host: str, allow_remote: bool) -> None:
+    """Listening beyond this machine needs --allow-remote: plain HTTP there carries tokens in clear."""
+    if host in LOOPBACK:
+        return
+    if not allow_remote:
+        raise ConfigError("listening on a non-loopback address exposes the app to the network", field="--host",
+                          found=host, expected="127.0.0.1, or --allow-remote (then put it behind TLS: "
+                                               "docs/labelling.md, 'For a team')")
+    log.warning("ptrl serve listens on %s: anyone who can reach it can try tokens. Serve it over https "
+                "(a reverse proxy with TLS, and --secure-cookie) unless the network is trusted.", host)
+    print(f"WARNING: listening on {host} (not only this machine). Use TLS and --secure-cookie for a team "
+          "outside a trusted network (docs/labelling.md).")
+
+
 def serve(cfg: ServeConfig) -> None:
     """Run the labelling server until Ctrl-C; the export is written at shutdown too."""
+    check_host(cfg.host, cfg.allow_remote)
     db, project, videos, dataset, admin_token = prepare(cfg)
+    hosts = None if cfg.host in ("0.0.0.0", "::") and not cfg.public_hosts else \
+        tuple(dict.fromkeys([cfg.host, *LOOPBACK, *cfg.public_hosts]))
     app = create_app(db, project, videos, dataset=dataset, config=AppConfig(
         prefs_out=Path(cfg.prefs_out), majority=cfg.majority, prefetch=cfg.prefetch, autosave_s=cfg.autosave_s,
-        teacher=cfg.teacher))
+        teacher=cfg.teacher, secure_cookie=cfg.secure_cookie, allowed_hosts=hosts))
     base = f"http://{cfg.host}:{cfg.port}"
     print(f"ptrl serve: project {project.name!r} ({project.num_queries} queries, H={project.segment_length}, "
           f"k={project.k}) in {cfg.db}")

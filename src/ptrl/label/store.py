@@ -20,13 +20,13 @@ from ptrl.data.preferences import SKIP
 from ptrl.errors import ConfigError
 from ptrl.label import assign
 from ptrl.label.db import Database, hash_token
-from ptrl.label.schema import Annotator, Assignment, Label, Membership, Project, Query, RequestRecord
+from ptrl.label.schema import Annotator, Assignment, Label, LabelHistory, Membership, Project, Query, RequestRecord
 
 # y = 1 means the RIGHT (second) segment is preferred, as in PreferenceSet.
 CHOICES: dict[str, float] = {"left": 0.0, "right": 1.0, "equal": 0.5, "skip": SKIP}
 CHOICE_OF_VALUE: dict[float, str] = {v: k for k, v in CHOICES.items()}
-NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
-REQUEST_ID_RE = re.compile(r"^[A-Za-z0-9_-]{8,64}$")
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")  # used with fullmatch: no trailing newline
+REQUEST_ID_RE = re.compile(r"[A-Za-z0-9_-]{8,64}")  # used with fullmatch
 
 
 class ClientError(Exception):
@@ -109,7 +109,7 @@ def open_project(
                           found=f"{s0.shape} and {s1.shape}")
     if not isinstance(k, int) or k < 1:
         raise ConfigError("labels per query must be at least 1", field="k", found=k)
-    if not NAME_RE.match(name):
+    if not NAME_RE.fullmatch(name):
         raise ConfigError("bad project name", field="project", found=repr(name), expected=NAME_RE.pattern)
     key = project_key(dataset_fingerprint, s0, s1, segment_length)
     with db.session() as s:
@@ -151,13 +151,16 @@ def add_annotator(db: Database, name: str, *, admin: bool = False, projects: Seq
 
     With `projects` empty the annotator may label every project in this database, else only those.
     """
-    if not NAME_RE.match(name):
-        raise ConfigError("bad annotator name", field="name", found=repr(name),
-                          expected="1-64 letters, digits, '_', '.', '-'")
+    name = name.strip()
+    if not NAME_RE.fullmatch(name):
+        raise ConfigError("bad annotator name", field="name", found=repr(name)[:80],
+                          expected="1-64 letters, digits, '_', '.', '-', starting with a letter or digit")
     token = secrets.token_urlsafe(24)
     with db.session() as s:
-        if s.scalar(select(Annotator).where(Annotator.name == name)) is not None:
-            raise ConfigError("an annotator with this name already exists", field="name", found=repr(name))
+        clash = s.scalar(select(Annotator).where(func.lower(Annotator.name) == name.lower()))
+        if clash is not None:  # one namespace, whatever the case: "Bob" and "bob" are one person
+            raise ConfigError("an annotator with this name already exists", field="name", found=repr(name),
+                              expected=f"a name other than {clash.name!r} (names are compared ignoring case)")
         a = Annotator(name=name, token_hash=hash_token(token), is_admin=admin, all_projects=not projects)
         s.add(a)
         s.flush()
@@ -183,6 +186,35 @@ def ensure_admin(db: Database) -> str | None:
         i += 1
         name = f"admin{i}"
     return add_annotator(db, name, admin=True)[1]
+
+
+def _annotator_named(s: Session, name: str) -> Annotator:
+    a = s.scalar(select(Annotator).where(func.lower(Annotator.name) == name.strip().lower()))
+    if a is None:
+        raise ConfigError("no such annotator", field="name", found=repr(name)[:80],
+                          expected=sorted(s.scalars(select(Annotator.name))))
+    return a
+
+
+def rotate_token(db: Database, name: str, *, issue: bool) -> str | None:
+    """Replace an annotator's token: a new one (returned) with `issue`, else none works (revoked)."""
+    token = secrets.token_urlsafe(24) if issue else None
+    with db.session() as s:
+        a = _annotator_named(s, name)
+        # a revoked annotator keeps a unique hash that no token has (the hash of random bytes)
+        a.token_hash = hash_token(token if token is not None else "revoked:" + secrets.token_hex(32))
+    return token
+
+
+def delete_annotator(db: Database, name: str) -> int:
+    """Delete an annotator with their labels, queue, history and request records; returns the label count."""
+    with db.session() as s:
+        a = _annotator_named(s, name)
+        n = int(s.scalar(select(func.count()).select_from(Label).where(Label.annotator_id == a.id)) or 0)
+        for table in (Label, LabelHistory, Assignment, RequestRecord, Membership):
+            s.execute(delete(table).where(table.annotator_id == a.id))
+        s.delete(a)
+    return n
 
 
 def list_annotators(db: Database) -> list[AnnotatorInfo]:
@@ -233,7 +265,7 @@ def _queued_query(s: Session, project_id: int, annotator_id: int, query_id: int)
 
 
 def _check_request_id(request_id: str | None) -> None:
-    if request_id is not None and not REQUEST_ID_RE.match(request_id):
+    if request_id is not None and not REQUEST_ID_RE.fullmatch(request_id):
         raise ClientError(422, "request_id must be 8-64 characters from A-Z a-z 0-9 _ -")
 
 
@@ -254,6 +286,11 @@ def write_label(db: Database, project_id: int, annotator_id: int, query_id: int,
             if rec is not None:
                 if rec.kind != "label" or rec.query_id != query_id or rec.value != value:
                     raise ClientError(409, f"request_id {request_id!r} was already used for a different request")
+                current = s.scalar(select(Label.value).where(Label.annotator_id == annotator_id,
+                                                             Label.query_id == query_id))
+                if current != value:  # a replay acknowledges only a label that still stands
+                    raise ClientError(409, f"request_id {request_id!r} wrote a label that has since been "
+                                           "undone or changed; send a new request id to label again")
                 q = s.get(Query, query_id)
                 return LabelAck(query_id, q.idx, choice, value, rec.created_at, True)
         q = _queued_query(s, project_id, annotator_id, query_id)
@@ -263,7 +300,9 @@ def write_label(db: Database, project_id: int, annotator_id: int, query_id: int,
         if row is None:
             s.add(Label(project_id=project_id, annotator_id=annotator_id, query_id=query_id, value=value,
                         seq=seq, created_at=now))
-        elif row.value != value:
+        elif row.value != value:  # a changed choice: the earlier one is kept for undo
+            s.add(LabelHistory(annotator_id=annotator_id, query_id=query_id, value=row.value, seq=row.seq,
+                               created_at=row.created_at))
             row.value, row.seq, row.created_at = value, seq, now
         else:
             now = row.created_at  # same content again: nothing to change
@@ -276,8 +315,9 @@ def write_label(db: Database, project_id: int, annotator_id: int, query_id: int,
 def undo_last(db: Database, project_id: int, annotator_id: int, request_id: str | None = None) -> LabelAck | None:
     """Delete this annotator's most recent label in the project and put the query back at the front.
 
-    Returns what was removed (None when there was nothing to undo). A retried request id undoes
-    nothing more.
+    Returns what was removed (None when there was nothing to undo). When that label had replaced an
+    earlier choice of the same query, the earlier choice is restored instead (and the query stays
+    answered). A retried request id undoes nothing more.
     """
     _check_request_id(request_id)
     with db.session() as s:
@@ -296,8 +336,15 @@ def undo_last(db: Database, project_id: int, annotator_id: int, request_id: str 
         if row is not None:
             q = s.get(Query, row.query_id)
             ack = LabelAck(q.id, q.idx, CHOICE_OF_VALUE[row.value], row.value, row.created_at, False)
-            s.execute(delete(Label).where(Label.id == row.id))
-            assign.move_to_front(s, project_id, annotator_id, q.id)
+            earlier = s.scalar(select(LabelHistory).where(LabelHistory.annotator_id == annotator_id,
+                                                          LabelHistory.query_id == q.id)
+                               .order_by(LabelHistory.id.desc()).limit(1))
+            if earlier is not None:  # undoing a changed choice restores the choice before it
+                row.value, row.seq, row.created_at = earlier.value, earlier.seq, earlier.created_at
+                s.delete(earlier)
+            else:
+                s.execute(delete(Label).where(Label.id == row.id))
+                assign.move_to_front(s, project_id, annotator_id, q.id)
         if request_id is not None:
             s.add(RequestRecord(annotator_id=annotator_id, request_id=request_id, kind="undo",
                                 query_id=None if ack is None else ack.query_id,

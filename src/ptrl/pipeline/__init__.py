@@ -17,9 +17,23 @@ per stage), `run` (the job and its table), `study` (several jobs and one table).
 """
 from ptrl.layout import DatasetRef, RunLayout
 from ptrl.pipeline.cache import StageRecord, Stages, stage_key
-from ptrl.pipeline.config import (LEARNED_METHODS, METHODS, CollectSpec, DatasetConfig, EvaluateConfig,
-                                  IQLStageConfig, PipelineConfig, QueriesConfig, RelabelConfig, ReportConfig,
-                                  RewardConfig, TeacherConfig, apply_override, config_from_dict, load_config)
+from ptrl.pipeline.config import (
+                                  LEARNED_METHODS,
+                                  METHODS,
+                                  CollectSpec,
+                                  DatasetConfig,
+                                  EvaluateConfig,
+                                  IQLStageConfig,
+                                  PipelineConfig,
+                                  QueriesConfig,
+                                  RelabelConfig,
+                                  ReportConfig,
+                                  RewardConfig,
+                                  TeacherConfig,
+                                  apply_override,
+                                  config_from_dict,
+                                  load_config,
+)
 from ptrl.pipeline.run import PipelineResult, package_versions, run_pipeline, write_results_table
 from ptrl.pipeline.stages import prefs_path
 

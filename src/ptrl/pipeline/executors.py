@@ -90,8 +90,8 @@ def _bar(total: int, desc: str) -> Any:
 # ---------------------------------------------------------------------------------------- local
 class LocalExecutor:
     """This machine: tasks in this process (one worker, or a single task), else in `workers` spawned
-    processes, longest first (the order given). A pool whose worker died is replaced and its
-    unfinished tasks run again."""
+    processes, longest first (the order given). A worker that dies breaks its whole pool, so the
+    unfinished tasks then run again, each in a pool of its own."""
 
     name = "local"
 
@@ -108,8 +108,9 @@ class LocalExecutor:
         todo = list(range(len(tasks)))
         bar = _bar(len(tasks), desc)
         try:
-            while todo:
-                todo = self._pool_round(tasks, todo, attempts, outcomes, bar)
+            todo = self._pool_round(tasks, todo, attempts, outcomes, bar)
+            while todo:  # after a worker died, rerun each task alone: one that kills its worker harms no other
+                todo = [j for i in todo for j in self._pool_round(tasks, [i], attempts, outcomes, bar)]
         finally:
             if bar is not None:
                 bar.close()

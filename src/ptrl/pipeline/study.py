@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from ptrl.configfile import apply_override, read_toml
 from ptrl.errors import ConfigError
 from ptrl.io import write_text_atomic
-from ptrl.configfile import apply_override, read_toml
 from ptrl.pipeline.config import PipelineConfig, config_from_dict
 from ptrl.pipeline.run import run_pipeline
 from ptrl.relabel.normalize import DEFAULT_METHOD, check_method

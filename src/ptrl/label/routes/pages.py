@@ -4,7 +4,8 @@
 import json
 from typing import Annotated
 
-from fastapi import APIRouter, Query as QueryParam, Request
+from fastapi import APIRouter, Request
+from fastapi import Query as QueryParam
 from fastapi.responses import HTMLResponse, RedirectResponse
 
 from ptrl.label import store
