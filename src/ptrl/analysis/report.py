@@ -20,6 +20,7 @@ import numpy as np
 
 from ptrl.analysis import plots
 from ptrl.analysis.checks import episode_length_checks, method_notes
+from ptrl.analysis.human_eval import report_section as human_eval_section
 from ptrl.analysis.page import Section, counts, fmt, img, render_page
 from ptrl.analysis.report_segments import ChainRecords, models_on_segments
 from ptrl.analysis.tables import METHOD_LABELS, summarize, to_html
@@ -55,6 +56,9 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments
                 _curves(run_dir, runs, config), _accuracy(runs)]
     log("report: agreement and segment figures")
     sections += models_on_segments(run_dir, manifest, runs, segments, video, rep.get("video_size", 256), log)
+    judged = human_eval_section(run_dir)
+    if judged is not None:
+        sections.append(judged)
     page = render_page(f"ptrl report — {config.get('name', run_dir.name)}", sections)
     out = Path(out) if out is not None else layout.report
     write_text_atomic(out, page)

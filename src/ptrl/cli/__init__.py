@@ -34,6 +34,7 @@ _STAGES: list[str] = [
     "pipeline",
     "pebble",
     "study",
+    "human_eval",
 ]
 
 
