@@ -141,3 +141,73 @@ def test_browser_plays_both_videos_and_labels_by_keyboard(live_server):
     assert back.starts_0.tolist() == q.starts_0[:3].tolist() and back.starts_1.tolist() == q.starts_1[:3].tolist()
     assert back.labels.tolist() == [0.0, 0.5, 1.0]
     assert back.annotators.tolist() == ["alice"] * 3 and back.teacher == "human"
+
+
+@pytest.mark.slow
+def test_browser_compares_two_agents_and_the_answer_counts(tmp_path, datasets_dir):
+    """`ptrl evaluate-humans --serve`'s setup: rollouts of two methods' agents side by side, judged by key."""
+    if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
+        pytest.skip("Debian's chromium is not installed (bash scripts/install-system-deps.sh)")
+    pytest.importorskip("playwright.sync_api")
+    from ptrl.envs.render import gl_available
+
+    ok, why = gl_available()
+    if not ok:
+        pytest.skip(f"no offscreen OpenGL: {why}")
+    import sys
+
+    import uvicorn
+    from playwright.sync_api import sync_playwright
+
+    from ptrl.analysis.human_eval import build_comparisons, win_rates
+    from ptrl.cli.human_eval import INSTRUCTIONS
+    from ptrl.label import store
+    from ptrl.label.app import AppConfig, create_app
+    from ptrl.label.server import ServeConfig, export_project, prepare
+    from ptrl.pipeline import run_pipeline
+    from ptrl.pipeline.config import config_from_dict
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipeline"))
+    from test_pipeline_run import tiny_config, tiny_dataset
+
+    data = tiny_dataset(tmp_path / "tiny.npz")
+    run_dir = tmp_path / "run"
+    run_pipeline(config_from_dict(tiny_config(data, methods=["mr", "task-reward"], torch_threads=1)), run_dir,
+                 log=lambda m: None)
+    comps = build_comparisons(run_dir, ["mr", "task-reward"], rollouts=1, horizon=20)
+    rollouts, queries = comps.save(tmp_path / "he")
+    (tmp_path / "he" / "instructions.txt").write_text(INSTRUCTIONS)
+    cfg = ServeConfig(dataset=rollouts, queries=queries, prefs_out=tmp_path / "he" / "labels.npz",
+                      db=f"sqlite:///{tmp_path / 'labels.db'}", cache=tmp_path / "cache", video_size=160, prefetch=0,
+                      project="agents-run", instructions=tmp_path / "he" / "instructions.txt")
+    db, project, videos, dataset, _admin = prepare(cfg)
+    token = store.add_annotator(db, "judy")[1]
+    app = create_app(db, project, videos, dataset=dataset, config=AppConfig(prefs_out=cfg.prefs_out, autosave_s=0))
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    while not server.started:
+        time.sleep(0.05)
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page(viewport={"width": 1100, "height": 900})
+                page.goto(f"http://127.0.0.1:{port}/login?token={token}", timeout=30_000)
+                page.wait_for_url(f"http://127.0.0.1:{port}/", timeout=30_000)
+                page.wait_for_function(BOTH_READY, timeout=120_000)
+                assert "Two agents try the same task" in page.text_content("body")
+                shot = os.environ.get("PTRL_AGENTS_SCREENSHOT")  # docs/labelling-agents.png is made this way
+                if shot:
+                    page.screenshot(path=shot, full_page=True)
+                left = comps.sides[0][0]
+                page.keyboard.press("ArrowLeft")  # the left agent is better
+                page.wait_for_function("() => document.body.innerText.includes('saved')", timeout=20_000)
+            finally:
+                browser.close()
+    finally:
+        server.should_exit = True
+        th.join(timeout=15)
+    (row,) = win_rates(comps, export_project(cfg.db, tmp_path / "he" / "out.npz", project="agents-run"))
+    assert row["judged"] == 1 and row["a_wins" if left == row["method_a"] else "b_wins"] == 1
