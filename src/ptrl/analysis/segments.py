@@ -33,6 +33,7 @@ def score_segments(model: torch.nn.Module, dataset: EpisodeDataset, starts: np.n
     """
     was_training = model.training
     model.eval()
+    dev = next(model.parameters()).device  # the segments go where the model is
     starts = np.asarray(starts, dtype=np.int64).reshape(-1)
     scores, rewards, weights = [], [], []
     try:
@@ -41,14 +42,14 @@ def score_segments(model: torch.nn.Module, dataset: EpisodeDataset, starts: np.n
             act = seg["actions"]
             if clip_actions is not None:
                 act = np.clip(act, -clip_actions, clip_actions)
-            out = model(torch.as_tensor(seg["observations"], dtype=torch.float32),  # (B, H, ds)
-                        torch.as_tensor(act, dtype=torch.float32),  # (B, H, da)
-                        torch.as_tensor(seg["timesteps"], dtype=torch.long),  # (B, H)
+            out = model(torch.as_tensor(seg["observations"], dtype=torch.float32, device=dev),  # (B, H, ds)
+                        torch.as_tensor(act, dtype=torch.float32, device=dev),  # (B, H, da)
+                        torch.as_tensor(seg["timesteps"], dtype=torch.long, device=dev),  # (B, H)
                         None)
-            scores.append(out.score.float().numpy())
-            rewards.append(out.rewards.float().numpy())
+            scores.append(out.score.float().cpu().numpy())
+            rewards.append(out.rewards.float().cpu().numpy())
             if out.weights is not None:
-                weights.append(out.weights.float().numpy())
+                weights.append(out.weights.float().cpu().numpy())
     finally:
         model.train(was_training)
     return SegmentOutputs(np.concatenate(scores), np.concatenate(rewards),
