@@ -231,3 +231,45 @@ def test_unknown_host_headers_are_refused_when_hosts_are_set(label_env):
     with TestClient(app) as c:
         assert c.get("/healthz").status_code == 200
         assert c.get("/healthz", headers={"Host": "evil.example"}).status_code == 400
+
+
+# ----------------------------------------------------------------------------- sessions and one-time links
+def test_a_login_link_works_once_and_the_cookie_is_a_session(label_env):
+    from ptrl.label import sessions
+
+    c = label_env.client
+    code = store.login_link(label_env.db, "alice")
+    page = c.get(f"/login?code={code}")
+    assert 'name="code"' in page.text and "set-cookie" not in page.headers
+    r = c.post("/login", data={"code": code}, headers=H, follow_redirects=False)
+    assert r.status_code == 303
+    cookie = r.cookies[COOKIE]
+    assert cookie.startswith("s.") and cookie != label_env.tokens["alice"]  # the token never sits in a browser
+    assert c.get("/api/me").json()["annotator"] == "alice"
+    c.cookies.clear()
+    again = c.post("/login", data={"code": code}, headers=H, follow_redirects=False)
+    assert again.status_code == 401 and "used already" in again.text  # a second use opens nothing
+    expired = sessions.create_link(label_env.db, store.authenticate(label_env.db, label_env.tokens["bob"]).id, ttl_s=-1)
+    assert c.post("/login", data={"code": expired}, headers=H).status_code == 401
+
+
+def test_logout_and_revoke_end_sessions(label_env):
+    c = label_env.client
+    _login(c, label_env.tokens["bob"])
+    session = c.cookies[COOKIE]
+    assert c.post("/logout", headers=H, follow_redirects=False).status_code == 303
+    assert store.authenticate(label_env.db, session) is None  # ended on the server, not only in the browser
+    _login(c, label_env.tokens["bob"])
+    session = c.cookies[COOKIE]
+    link = store.login_link(label_env.db, "bob")
+    store.rotate_token(label_env.db, "bob", issue=False)
+    assert store.authenticate(label_env.db, session) is None
+    assert c.post("/login", data={"code": link}, headers=H).status_code == 401
+
+
+def test_an_idle_session_expires(label_env):
+    from ptrl.label import sessions
+
+    who = store.authenticate(label_env.db, label_env.tokens["alice"])
+    short = sessions.start_session(label_env.db, who.id, ttl_s=-1)
+    assert store.authenticate(label_env.db, short) is None

@@ -10,7 +10,7 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
-from ptrl.analysis.human_eval import build_comparisons, win_rates, wilson
+from ptrl.analysis.human_eval import build_comparisons, wilson, win_rates
 from ptrl.data.preferences import PreferenceSet
 from ptrl.errors import ConfigError
 

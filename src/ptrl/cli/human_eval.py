@@ -49,7 +49,8 @@ def evaluate_humans(
     data, queries = comps.save(folder)
     typer.echo(f"{len(comps.sides)} comparisons of {', '.join(names)} ({len(comps.rollouts)} rollouts) in {folder}")
     if serve:
-        from ptrl.label.server import ServeConfig, serve as run_server
+        from ptrl.label.server import ServeConfig
+        from ptrl.label.server import serve as run_server
 
         (folder / "instructions.txt").write_text(INSTRUCTIONS)
         run_server(ServeConfig(dataset=data, queries=queries, prefs_out=folder / "labels.npz", db=db, host=host,

@@ -105,11 +105,11 @@ def train_iql_command(
     device: Annotated[str, opt.device(" The whole dataset is kept on the device.")] = "auto",
 ) -> None:
     """Train IQL (official per-domain settings) on a dataset whose rewards are relabelled or true."""
-    from ptrl.device import resolve_device
     import numpy as np
     import torch
 
     from ptrl.data.loaders import load_dataset
+    from ptrl.device import resolve_device
     from ptrl.envs.registry import get_task
     from ptrl.errors import DataError
     from ptrl.relabel.normalize import iql_rewards

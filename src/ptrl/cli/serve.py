@@ -66,9 +66,10 @@ def register(app: typer.Typer) -> None:
         from ptrl.label import store
         from ptrl.label.db import Database
 
-        info, token = store.add_annotator(Database(db), name, admin=admin, projects=project or ())
+        database = Database(db)
+        info, token = store.add_annotator(database, name, admin=admin, projects=project or ())
         typer.echo(f"{'admin' if info.is_admin else 'annotator'} {info.name}: token {token}")
-        typer.echo(f"login link: http://HOST:PORT/login?token={token}")
+        typer.echo(f"login link (works once, for 7 days): http://HOST:PORT/login?code={store.login_link(database, info.name)}")
 
     @serve_app.command("admin-token")
     def admin_token(
@@ -79,16 +80,30 @@ def register(app: typer.Typer) -> None:
         from ptrl.label import store
         from ptrl.label.db import Database
 
-        _info, token = store.add_annotator(Database(db), name, admin=True)
-        typer.echo(f"admin {name}: token {token}")
-        typer.echo(f"login link: http://HOST:PORT/login?token={token}")
+        database = Database(db)
+        info, token = store.add_annotator(database, name, admin=True)
+        typer.echo(f"admin {info.name}: token {token}")
+        typer.echo(f"login link (works once, for 7 days): http://HOST:PORT/login?code={store.login_link(database, info.name)}")
+
+    @serve_app.command("login-link")
+    def login_link(
+        name: Annotated[str, typer.Argument(help="Annotator who gets a new one-time login link.")],
+        db: Annotated[str, typer.Option(help=DB_HELP)] = DEFAULT_DB,
+        days: Annotated[float, typer.Option(help="Days the link stays valid (it works once).")] = 7.0,
+    ) -> None:
+        """Print a one-time login link (e.g. for a new browser); the token itself never goes in a URL."""
+        from ptrl.label import store
+        from ptrl.label.db import Database
+
+        code = store.login_link(Database(db), name, ttl_s=days * 24 * 3600)
+        typer.echo(f"login link for {name} (works once, for {days:g} days): http://HOST:PORT/login?code={code}")
 
     @serve_app.command("revoke")
     def revoke(
         name: Annotated[str, typer.Argument(help="Annotator whose token stops working now.")],
         db: Annotated[str, typer.Option(help=DB_HELP)] = DEFAULT_DB,
     ) -> None:
-        """Revoke an annotator's token (their labels stay); `rotate` gives them a new one."""
+        """Revoke an annotator's token, sessions and login links (their labels stay); `rotate` gives a new token."""
         from ptrl.label import store
         from ptrl.label.db import Database
 
@@ -104,9 +119,10 @@ def register(app: typer.Typer) -> None:
         from ptrl.label import store
         from ptrl.label.db import Database
 
-        token = store.rotate_token(Database(db), name, issue=True)
+        database = Database(db)
+        token = store.rotate_token(database, name, issue=True)
         typer.echo(f"{name}: new token {token}")
-        typer.echo(f"login link: http://HOST:PORT/login?token={token}")
+        typer.echo(f"login link (works once, for 7 days): http://HOST:PORT/login?code={store.login_link(database, name)}")
 
     @serve_app.command("delete-annotator")
     def delete_annotator(

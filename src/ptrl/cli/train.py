@@ -108,11 +108,11 @@ def train_reward(
     Example: ptrl train-reward --model pt --dataset hopper.hdf5 --prefs prefs.npz --preset cpu --out runs/pt
     Load the result in Python with ptrl.load_reward_model("runs/pt/best").
     """
-    from ptrl.device import resolve_device
     import torch
 
     from ptrl.data.loaders import load_dataset
     from ptrl.data.preferences import PreferenceSet
+    from ptrl.device import resolve_device
     from ptrl.training import presets, train_reward_model
 
     resolve_device(device)  # a bad spelling or a missing GPU fails before any data is read

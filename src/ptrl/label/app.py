@@ -21,6 +21,7 @@ from ptrl.label.db import Database
 from ptrl.label.guard import RequestGuard
 from ptrl.label.routes.admin import admin_router
 from ptrl.label.routes.annotator import annotator_router
+from ptrl.label.routes.login import login_router
 from ptrl.label.routes.pages import pages_router
 from ptrl.label.store import ClientError, ProjectInfo
 from ptrl.label.videos import Prerenderer, VideoSource
@@ -107,7 +108,7 @@ def create_app(db: Database, project: ProjectInfo, videos: VideoSource | None, *
             resp.headers.setdefault("Cache-Control", "no-store")
         return resp
 
-    for router in (pages_router(ctx), annotator_router(ctx), admin_router(ctx)):
+    for router in (login_router(ctx), pages_router(ctx), annotator_router(ctx), admin_router(ctx)):
         app.include_router(router)
     app.add_middleware(RequestGuard, cookie=COOKIE, allowed_hosts=ctx.cfg.allowed_hosts)  # outermost: first to see
     app.state.ctx = ctx  # tests and tools reach the server's state here

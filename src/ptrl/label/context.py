@@ -72,7 +72,7 @@ class AppContext:
             who = store.authenticate(self.db, token_of(request))
             if who is None:
                 raise HTTPException(401, "missing or invalid token: send 'Authorization: Bearer <token>' "
-                                         "or open your /login?token=... link first",
+                                         "or log in at /login first",
                                     headers={"WWW-Authenticate": "Bearer"})
             if not store.can_access(self.db, who, self.project.id):
                 raise HTTPException(403, f"annotator {who.name!r} is not a member of project {self.project.name!r}")

@@ -131,6 +131,25 @@ class LabelHistory(Base):
     created_at: Mapped[float] = mapped_column(Float)
 
 
+class LoginLink(Base):
+    """A one-time login code: usable once, until it expires; only its hash is stored."""
+
+    __tablename__ = "login_links"
+    code_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
+    annotator_id: Mapped[int] = mapped_column(ForeignKey("annotators.id", ondelete="CASCADE"), index=True)
+    expires_at: Mapped[float] = mapped_column(Float)
+    used_at: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class BrowserSession(Base):
+    """What a browser's login cookie holds: a session token (hashed here) that expires unless used."""
+
+    __tablename__ = "sessions"
+    token_hash: Mapped[str] = mapped_column(String(64), primary_key=True)
+    annotator_id: Mapped[int] = mapped_column(ForeignKey("annotators.id", ondelete="CASCADE"), index=True)
+    expires_at: Mapped[float] = mapped_column(Float)
+
+
 class RequestRecord(Base):
     """A client request id already applied, with the answer it got (idempotent retries)."""
 

@@ -109,11 +109,14 @@ def serve(cfg: ServeConfig) -> None:
     print(f"ptrl serve: project {project.name!r} ({project.num_queries} queries, H={project.segment_length}, "
           f"k={project.k}) in {cfg.db}")
     if admin_token:
-        print(f"admin login (shown once, keep it): {base}/login?token={admin_token}")
+        admin = next(a for a in store.list_annotators(db) if a.is_admin)
+        print(f"admin token (shown once, keep it): {admin_token}")
+        print(f"admin login (works once, for 7 days): {base}/login?code={store.login_link(db, admin.name)}")
     n = sum(not a.is_admin for a in store.list_annotators(db))
     if n == 0:
         print("no annotators yet: create one with  ptrl serve add-annotator NAME --db " + cfg.db)
-    print(f"annotators open their login link: {base}/login?token=<their token>")
+    print(f"annotators open their one-time login link ({base}/login?code=..., from `ptrl serve add-annotator` "
+          "or `login-link NAME`) or paste their token on the login page")
     print(f"labels are exported to {cfg.prefs_out} (every {cfg.autosave_s:.0f} s, on the admin page, at exit)")
     uvicorn.run(app, host=cfg.host, port=cfg.port, log_level="warning")
 

@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from ptrl.data.preferences import SKIP
 from ptrl.errors import ConfigError
-from ptrl.label import assign
+from ptrl.label import assign, sessions
 from ptrl.label.db import Database, hash_token
 from ptrl.label.schema import Annotator, Assignment, Label, LabelHistory, Membership, Project, Query, RequestRecord
 
@@ -203,7 +203,15 @@ def rotate_token(db: Database, name: str, *, issue: bool) -> str | None:
         a = _annotator_named(s, name)
         # a revoked annotator keeps a unique hash that no token has (the hash of random bytes)
         a.token_hash = hash_token(token if token is not None else "revoked:" + secrets.token_hex(32))
+        sessions.end_all(s, a.id)  # logged-in browsers and unused login links stop too
     return token
+
+
+def login_link(db: Database, name: str, ttl_s: float = sessions.LINK_TTL_S) -> str:
+    """A one-time login code for annotator `name` (the link is /login?code=<code>)."""
+    with db.session() as s:
+        annotator_id = _annotator_named(s, name).id
+    return sessions.create_link(db, annotator_id, ttl_s)
 
 
 def delete_annotator(db: Database, name: str) -> int:
@@ -213,6 +221,7 @@ def delete_annotator(db: Database, name: str) -> int:
         n = int(s.scalar(select(func.count()).select_from(Label).where(Label.annotator_id == a.id)) or 0)
         for table in (Label, LabelHistory, Assignment, RequestRecord, Membership):
             s.execute(delete(table).where(table.annotator_id == a.id))
+        sessions.end_all(s, a.id)
         s.delete(a)
     return n
 
@@ -224,9 +233,16 @@ def list_annotators(db: Database) -> list[AnnotatorInfo]:
 
 
 def authenticate(db: Database, token: str | None) -> AnnotatorInfo | None:
-    """The annotator this token belongs to, or None."""
+    """The annotator this token (an annotator's token, or a live browser session's) belongs to, or None."""
     if not token or len(token) > 256:
         return None
+    if token.startswith("s."):
+        owner = sessions.session_owner(db, token)
+        if owner is None:
+            return None
+        with db.session() as s:
+            a = s.get(Annotator, owner)
+            return None if a is None else AnnotatorInfo(a.id, a.name, a.is_admin, a.all_projects)
     with db.session() as s:
         a = s.scalar(select(Annotator).where(Annotator.token_hash == hash_token(token)))
         return None if a is None else AnnotatorInfo(a.id, a.name, a.is_admin, a.all_projects)

@@ -84,11 +84,12 @@ class AppTeacher:
         base = f"http://{self.host}:{self.port}"
         self.log(f"PEBBLE stage {stage}: {len(queries)} queries waiting in project {name!r} ({self.db})")
         if server is not None:
-            self.log(f"  label at {base}/  (annotators log in once with {base}/login?token=<their token>)")
+            self.log(f"  label at {base}/  (annotators log in with a one-time link, or paste their token at {base}/login)")
         else:
             self.log(f"  serve them with the labelling app on this database (project {name!r})")
         for who, tok in tokens.items():
-            self.log(f"  new {who} login: {base}/login?token={tok}")
+            self.log(f"  new {who} login: {base}/login?code={store.login_link(database, who)} (works once; "
+                     f"token {tok})")
         if tokens and self.tokens_file is not None:
             old = json.loads(Path(self.tokens_file).read_text()) if Path(self.tokens_file).exists() else {}
             write_json_atomic(self.tokens_file, {**old, **tokens})

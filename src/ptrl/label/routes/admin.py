@@ -96,7 +96,8 @@ def admin_router(ctx: AppContext) -> APIRouter:
                                               projects=() if body.admin else (project.name,))
         except PtrlError as exc:
             raise HTTPException(409, str(exc)[:300]) from None
-        return {"annotator": dataclasses.asdict(info), "token": token, "login": f"/login?token={token}"}
+        return {"annotator": dataclasses.asdict(info), "token": token,
+                "login": f"/login?code={store.login_link(db, info.name)}"}  # works once
 
     @router.post("/release")
     def release(_who: Admin, body: ReleaseIn) -> dict:

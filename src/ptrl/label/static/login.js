@@ -1,5 +1,5 @@
-// The login link (/login?token=...) exchanges itself for the cookie: the token leaves the address bar
-// and the history at once, and travels on in the body of a same-origin POST.
+// A login link (/login?code=... or ?token=...) exchanges itself for a session cookie: the code leaves
+// the address bar and the history at once, and travels on in the body of a same-origin POST.
 (function () {
   const form = document.getElementById("exchange");
   if (!form) return;
