@@ -26,9 +26,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture
-def live_server(tmp_path: Path, datasets_dir: Path):
-    """`ptrl serve`'s own setup (real renderer) on a random loopback port, in a thread."""
+def _need_browser_and_gl() -> None:
+    """Skip unless chromium, Playwright and offscreen OpenGL (for the videos) are all here."""
     if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
         pytest.skip("Debian's chromium is not installed (bash scripts/install-system-deps.sh)")
     pytest.importorskip("playwright.sync_api")
@@ -37,6 +36,12 @@ def live_server(tmp_path: Path, datasets_dir: Path):
     ok, why = gl_available()
     if not ok:
         pytest.skip(f"no offscreen OpenGL: {why}")
+
+
+@pytest.fixture
+def live_server(tmp_path: Path, datasets_dir: Path):
+    """`ptrl serve`'s own setup (real renderer) on a random loopback port, in a thread."""
+    _need_browser_and_gl()
     import uvicorn
 
     from ptrl.data import load_d4rl_hdf5, sample_queries
@@ -146,14 +151,7 @@ def test_browser_plays_both_videos_and_labels_by_keyboard(live_server):
 @pytest.mark.slow
 def test_browser_compares_two_agents_and_the_answer_counts(tmp_path, datasets_dir):
     """`ptrl evaluate-humans --serve`'s setup: rollouts of two methods' agents side by side, judged by key."""
-    if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
-        pytest.skip("Debian's chromium is not installed (bash scripts/install-system-deps.sh)")
-    pytest.importorskip("playwright.sync_api")
-    from ptrl.envs.render import gl_available
-
-    ok, why = gl_available()
-    if not ok:
-        pytest.skip(f"no offscreen OpenGL: {why}")
+    _need_browser_and_gl()
     import sys
 
     import uvicorn

@@ -160,20 +160,22 @@ def _kill_when_started(stage_dir: Path, title: str, after_s: float, state: dict)
             state["killed"] = state.get("killed", 0) + 1
 
 
-def _long_iql_config(data: Path, steps: int) -> dict:
-    return tiny_config(data, methods=["mr", "task-reward"], seeds=[0, 1], torch_threads=1,
-                       **{"iql.steps": steps, "iql.eval_interval": steps})
-
-
-def test_a_killed_ray_worker_is_retried_once_and_nothing_is_duplicated(tmp_path, ray_executor):
+def _run_killing_the_iql_worker(tmp_path: Path, executor) -> tuple:  # noqa: ANN001
+    """A 2 × 2 run whose batched-IQL task's worker is SIGKILLed 0.5 s into the stage."""
     data = tiny_dataset(tmp_path / "tiny.npz")
-    cfg = config_from_dict(_long_iql_config(data, 4000))
+    cfg = config_from_dict(tiny_config(data, methods=["mr", "task-reward"], seeds=[0, 1], torch_threads=1,
+                                       **{"iql.steps": 4000, "iql.eval_interval": 4000}))
     state: dict = {}
     watcher = threading.Thread(target=_kill_when_started,
                                args=(tmp_path / "run/iql/mr/seed0", "ray::iql", 0.5, state), daemon=True)
     watcher.start()
-    result = run_pipeline(cfg, tmp_path / "run", executor=ray_executor, log=lambda m: None)
+    result = run_pipeline(cfg, tmp_path / "run", executor=executor, log=lambda m: None)
     watcher.join(timeout=5)
+    return result, state
+
+
+def test_a_killed_ray_worker_is_retried_once_and_nothing_is_duplicated(tmp_path, ray_executor):
+    result, state = _run_killing_the_iql_worker(tmp_path, ray_executor)
     assert state.get("killed") == 1, "the IQL task's worker was not found to kill"
     assert not result.failures and all(r["normalized_score"] is not None for r in result.results)
     for m, s in (("mr", 0), ("mr", 1), ("task-reward", 0), ("task-reward", 1)):
@@ -190,14 +192,7 @@ def test_a_task_dying_past_its_retries_is_reported_and_the_table_marks_it(tmp_pa
     from ptrl.pipeline.executors import RayExecutor
 
     ex = RayExecutor(retries=0, log=lambda m: None)  # the module's Ray instance, no retries
-    data = tiny_dataset(tmp_path / "tiny.npz")
-    cfg = config_from_dict(_long_iql_config(data, 4000))
-    state: dict = {}
-    watcher = threading.Thread(target=_kill_when_started,
-                               args=(tmp_path / "run/iql/mr/seed0", "ray::iql", 0.5, state), daemon=True)
-    watcher.start()
-    result = run_pipeline(cfg, tmp_path / "run", executor=ex, log=lambda m: None)
-    watcher.join(timeout=5)
+    result, state = _run_killing_the_iql_worker(tmp_path, ex)
     assert state.get("killed") == 1
     assert sorted((f["method"], f["seed"], f["stage"]) for f in result.failures) == [
         ("mr", 0, "iql"), ("mr", 1, "iql"), ("task-reward", 0, "iql"), ("task-reward", 1, "iql")]

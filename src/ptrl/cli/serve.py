@@ -69,7 +69,7 @@ def register(app: typer.Typer) -> None:
         database = Database(db)
         info, token = store.add_annotator(database, name, admin=admin, projects=project or ())
         typer.echo(f"{'admin' if info.is_admin else 'annotator'} {info.name}: token {token}")
-        typer.echo(f"login link (works once, for 7 days): http://HOST:PORT/login?code={store.login_link(database, info.name)}")
+        _print_link(store.login_link(database, info.name))
 
     @serve_app.command("admin-token")
     def admin_token(
@@ -83,7 +83,7 @@ def register(app: typer.Typer) -> None:
         database = Database(db)
         info, token = store.add_annotator(database, name, admin=True)
         typer.echo(f"admin {info.name}: token {token}")
-        typer.echo(f"login link (works once, for 7 days): http://HOST:PORT/login?code={store.login_link(database, info.name)}")
+        _print_link(store.login_link(database, info.name))
 
     @serve_app.command("login-link")
     def login_link(
@@ -122,7 +122,7 @@ def register(app: typer.Typer) -> None:
         database = Database(db)
         token = store.rotate_token(database, name, issue=True)
         typer.echo(f"{name}: new token {token}")
-        typer.echo(f"login link (works once, for 7 days): http://HOST:PORT/login?code={store.login_link(database, name)}")
+        _print_link(store.login_link(database, name))
 
     @serve_app.command("delete-annotator")
     def delete_annotator(
@@ -182,3 +182,7 @@ def register(app: typer.Typer) -> None:
         typer.echo(json.dumps({"fleiss_kappa": report["fleiss_kappa"], "pairs": len(report["pairwise"])}))
 
     app.add_typer(serve_app, name="serve")
+
+
+def _print_link(code: str, days: float = 7.0) -> None:
+    typer.echo(f"login link (works once, for {days:g} days): http://HOST:PORT/login?code={code}")

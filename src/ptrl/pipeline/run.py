@@ -29,7 +29,7 @@ from ptrl.pipeline.cache import StageRecord, Stages, now
 from ptrl.pipeline.config import PipelineConfig
 from ptrl.pipeline.executors import Executor, LocalExecutor, Outcome, RayExecutor, Task
 from ptrl.pipeline.stages import dataset_stage, queries_stage, teacher_stage
-from ptrl.pipeline.tasks import chain_task, iql_task, tail_task
+from ptrl.pipeline.tasks import chain_task, dataset_loader, iql_task, tail_task
 
 __all__ = ["PipelineResult", "package_versions", "run_pipeline", "write_results_table"]
 
@@ -73,7 +73,7 @@ def run_pipeline(config: PipelineConfig, run_dir: str | Path, *, log: Callable[[
         executor.check_run_dir(run_dir)  # every node must see the run folder: fail now, not in a task
 
     ref, dataset_info = dataset_stage(config, stages)
-    dataset = _loader(ref)
+    dataset = dataset_loader(ref)
     queries_done = queries_stage(config, stages, ref, dataset)
     teacher_done = teacher_stage(config, stages, queries_done, dataset)
     fingerprints = {"dataset": ref.fingerprint, "dataset_path": ref.path, "dataset_summary": dataset_info,
@@ -185,17 +185,6 @@ class _Chains:
         if not out and folder.exists():
             shutil.rmtree(folder)  # an earlier attempt's failures, now resolved
         return out
-
-
-def _loader(ref: DatasetRef) -> Callable[[], Any]:
-    cache: dict[str, Any] = {}
-
-    def dataset() -> Any:
-        if "ds" not in cache:
-            cache["ds"] = ref.load()
-        return cache["ds"]
-
-    return dataset
 
 
 def _set_threads(config: PipelineConfig, parallel: bool) -> None:

@@ -20,7 +20,7 @@ from ptrl.pipeline.cache import StageRecord, Stages
 from ptrl.pipeline.config import LEARNED_METHODS, PipelineConfig, config_from_dict
 from ptrl.pipeline.stages import evaluate_stage, iql_stage, iql_stages_batched, relabel_stage, reward_stage
 
-__all__ = ["chain", "chain_tail", "chain_task", "iql_task", "tail_task"]
+__all__ = ["chain", "chain_tail", "chain_task", "dataset_loader", "iql_task", "tail_task"]
 
 Log = Callable[[str], None] | None
 
@@ -34,7 +34,8 @@ def _context(config_dict: Mapping[str, Any], run_dir: str, log: Log, threads: in
     return config, Stages(Path(run_dir), log or (lambda msg: print(msg, file=sys.stderr, flush=True)))
 
 
-def _loader(ref: DatasetRef) -> Callable[[], Any]:
+def dataset_loader(ref: DatasetRef) -> Callable[[], Any]:
+    """The dataset, loaded on first use and kept (each process loads it once)."""
     cache: dict[str, Any] = {}
 
     def dataset() -> Any:
@@ -50,7 +51,7 @@ def chain_task(config_dict: Mapping[str, Any], run_dir: str, method: str, seed: 
                ) -> tuple[list[StageRecord], dict[str, Any]]:
     """One (method, seed) chain up to `upto` ("relabel" or "evaluate")."""
     config, stages = _context(config_dict, run_dir, log, threads)
-    head = chain(config, stages, method, seed, ref, teacher_key, _loader(ref), progress=False, upto=upto)
+    head = chain(config, stages, method, seed, ref, teacher_key, dataset_loader(ref), progress=False, upto=upto)
     return stages.records, head
 
 
@@ -63,7 +64,7 @@ def iql_task(config_dict: Mapping[str, Any], run_dir: str, jobs: Sequence[tuple[
     torch.set_num_threads(int(threads or before))
     try:
         dones = iql_stages_batched(config, stages, list(jobs), list(relabel_dones), get_task(config.task),
-                                   _loader(ref), progress=log is not None and sys.stderr.isatty())
+                                   dataset_loader(ref), progress=log is not None and sys.stderr.isatty())
     finally:
         torch.set_num_threads(before)
     return stages.records, dones
