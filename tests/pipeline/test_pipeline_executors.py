@@ -208,3 +208,12 @@ def test_the_run_folder_probe_says_what_a_node_cannot_see(tmp_path):
     assert _probe_run_dir(str(tmp_path / "check"), "token")[0] is True
     assert _probe_run_dir(str(tmp_path / "check"), "other")[0] is False  # another driver's folder
     assert _probe_run_dir(str(tmp_path / "elsewhere"), "token")[0] is False  # not mounted there
+
+
+def test_ray_requests_are_capped_at_the_largest_node(ray_executor):
+    from ptrl.pipeline.executors import _probe_run_dir  # a library function: Ray workers import it by name
+
+    out = ray_executor.run([Task("wants 64 CPUs", _probe_run_dir, ("/no/such/file", "x"), cpus=64)], "t")
+    assert out[0].ok and out[0].value[0] is False  # ran on the 2-CPU instance instead of waiting forever
+    with pytest.raises(ConfigError, match="no Ray node has one"):
+        ray_executor.run([Task("wants a GPU", _probe_run_dir, ("/no/such/file", "x"), gpus=1)], "t")

@@ -207,11 +207,23 @@ class RayExecutor:
                               expected="a run folder on a filesystem all nodes mount at the same path "
                                        "(NFS, a cluster filesystem), or --executor local")
 
+    def _fit(self, task: Task) -> tuple[float, float]:
+        """The task's (CPUs, GPUs), capped at the largest node (a request no node meets would wait forever)."""
+        nodes = [n.get("Resources", {}) for n in self.ray.nodes() if n.get("Alive")]
+        cpus = min(task.cpus, max((r.get("CPU", 0) for r in nodes), default=1) or 1)
+        if task.gpus and not any(r.get("GPU", 0) >= task.gpus for r in nodes):
+            raise ConfigError("a task asks for a GPU but no Ray node has one", field="device", found=task.name,
+                              expected="a cluster with GPU nodes, or device = 'cpu'")
+        return cpus, task.gpus
+
     def run(self, tasks: Sequence[Task], desc: str) -> list[Outcome]:
         ray = self.ray
         remote = ray.remote(_call)
-        refs = [remote.options(num_cpus=t.cpus, num_gpus=t.gpus, max_retries=self.retries, retry_exceptions=False,
-                               name=t.name).remote(t.fn, t.args) for t in tasks]
+        refs = []
+        for t in tasks:
+            cpus, gpus = self._fit(t)
+            refs.append(remote.options(num_cpus=cpus, num_gpus=gpus, max_retries=self.retries, retry_exceptions=False,
+                                       name=t.name).remote(t.fn, t.args))
         index = {ref: i for i, ref in enumerate(refs)}
         outcomes: list[Outcome | None] = [None] * len(tasks)
         bar = _bar(len(tasks), desc)
