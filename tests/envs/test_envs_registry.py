@@ -32,7 +32,7 @@ def test_unknown_task_lists_known_ones():
 
 
 def test_robosuite_tasks_say_what_they_need():
-    with pytest.raises(ConfigError, match=r"robosuite==1\.5\.2.*does not wrap robosuite"):
+    with pytest.raises(ConfigError, match="mujoco==3.3"):
         make_env("lift")
 
 

@@ -16,9 +16,9 @@ def _ensure_registered(spec: TaskSpec) -> None:
 
         gym.register_envs(gymnasium_robotics)
     elif spec.requires.startswith("robosuite"):
-        raise ConfigError(f"task '{spec.name}' needs {spec.requires}: it installs beside ptrl's pinned mujoco "
-                          "(pip install -e '.[robosuite]'), but ptrl does not wrap robosuite as a task yet",
-                          field="task", found=spec.name, expected="a Gymnasium task: hopper, walker2d, a maze")
+        raise ConfigError(f"task '{spec.name}' needs {spec.requires}, which ptrl's default environment does not "
+                          "install (robosuite 1.5 fails with mujoco 4.x; use a separate venv with mujoco==3.3.7)",
+                          field="task", found=spec.name)
 
 
 def episode_seed(seed: int, episode: int) -> int:
