@@ -32,7 +32,7 @@ def test_unknown_task_lists_known_ones():
 
 
 def test_robosuite_tasks_say_what_they_need():
-    with pytest.raises(ConfigError, match="mujoco==3.3"):
+    with pytest.raises(ConfigError, match="mujoco 3.5-3.9.*mujoco==3.9.0"):
         make_env("lift")
 
 

@@ -17,7 +17,7 @@ def _ensure_registered(spec: TaskSpec) -> None:
         gym.register_envs(gymnasium_robotics)
     elif spec.requires.startswith("robosuite"):
         raise ConfigError(f"task '{spec.name}' needs {spec.requires}, which ptrl's default environment does not "
-                          "install (robosuite 1.5 fails with mujoco 4.x; use a separate venv with mujoco==3.3.7)",
+                          "install (robosuite 1.5 fails with mujoco 3.10 and later; use a separate venv with mujoco==3.9.0)",
                           field="task", found=spec.name)
 
 

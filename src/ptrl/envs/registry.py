@@ -83,13 +83,13 @@ for size, lo, hi, steps in (("umaze", 23.85, 161.86, 300), ("medium", 13.13, 277
                            notes="maze2d-v1 analogue; D4RL's maze2d is a sparse-reward point mass"))
 
 # Robomimic (robosuite). Not importable with ptrl's default mujoco 4.x: robosuite 1.5.2 fails in
-# get_joint_qpos_addr unless mujoco==3.3.x (feasibility.md §1). Scores are success rates (0..1); the
-# paper's robomimic tasks are scored by success, so min 0 / max 1. Episode limits: robomimic's PH data.
+# get_joint_qpos_addr on mujoco 3.10 and later; 3.5-3.9 work (BENCHMARKS.md, "One mujoco").
+# Scores are success rates (0..1); the paper's robomimic tasks are scored by success, so min 0 / max 1. Episode limits: robomimic's PH data.
 register_task(TaskSpec("lift", "Lift", "robomimic", 500, 0.0, 1.0,
                        make_kwargs={"robots": "Panda", "control_freq": 20},
-                       requires="robosuite==1.5.* with mujoco==3.3.x (separate venv)",
+                       requires="robosuite==1.5.* with mujoco 3.5-3.9 (separate venv)",
                        notes="robosuite.make('Lift', robots='Panda'); action 7 (OSC pose + gripper)"))
 register_task(TaskSpec("pickplacecan", "PickPlaceCan", "robomimic", 500, 0.0, 1.0,
                        make_kwargs={"robots": "Panda", "control_freq": 20},
-                       requires="robosuite==1.5.* with mujoco==3.3.x (separate venv)",
+                       requires="robosuite==1.5.* with mujoco 3.5-3.9 (separate venv)",
                        notes="robosuite.make('PickPlaceCan', robots='Panda'); action 7"))
