@@ -12,7 +12,7 @@ from __future__ import annotations
 import secrets
 import time
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete
 
 from ptrl.label.db import Database, hash_token
 from ptrl.label.schema import BrowserSession, LoginLink
@@ -74,9 +74,3 @@ def end_all(s, annotator_id: int) -> None:  # noqa: ANN001
 def end_session(db: Database, token: str) -> None:
     with db.session() as s:
         s.execute(delete(BrowserSession).where(BrowserSession.token_hash == hash_token(token)))
-
-
-def live_sessions(db: Database, annotator_id: int) -> int:
-    with db.session() as s:
-        return len(list(s.scalars(select(BrowserSession.token_hash).where(
-            BrowserSession.annotator_id == annotator_id, BrowserSession.expires_at >= time.time()))))

@@ -188,9 +188,9 @@ class BatchedIQL:
         self.dropout_generators: list[torch.Generator] | None = [] if config.dropout else None
         for k, seed in enumerate(self.seeds):  # agent k starts where IQL(seed=seeds[k]) starts
             single = IQL(obs_dim, act_dim, config, seed=seed)
-            self.load_agent(k, single)
             if self.dropout_generators is not None:
-                self.dropout_generators.append(single.dropout_generator)
+                self.dropout_generators.append(torch.Generator())
+            self.load_agent(k, single)
         self.step = 0
         self.precision = resolve_precision(config.precision, self.device)
         self._autocast = lambda: torch.autocast(self.device.type, dtype=torch.bfloat16,
@@ -284,8 +284,10 @@ class BatchedIQL:
                 (self.value_optimizer, self.value, single.value_optimizer, single.value)]
 
     def load_agent(self, k: int, single: IQL) -> None:
-        """Make agent k a copy of `single` (networks and Adam moments; the step is shared by all)."""
+        """Make agent k a copy of `single` (networks, Adam moments, dropout stream; the step is shared by all)."""
         self._move(k, single, into_stack=True)
+        if self.dropout_generators is not None and single.dropout_generator is not None:
+            self.dropout_generators[k].set_state(single.dropout_generator.get_state())
 
     def agent(self, k: int) -> IQL:
         """Agent k as a single-agent CPU `IQL` (networks, Adam state, step): what `train_iql` saves."""
@@ -346,11 +348,6 @@ class GroupedIQL:
     def precision(self) -> str:
         return self.groups[0].precision
 
-    @property
-    def dropout_generators(self) -> list[torch.Generator] | None:
-        gens = [grp.dropout_generators for grp in self.groups]
-        return None if gens[0] is None else [x for grp in gens for x in grp]
-
     def split(self, items: Sequence) -> list[list]:
         """Per-agent items (samplers, rewards) cut into the groups' slices."""
         return [list(items[a:b]) for a, b in zip(self.bounds[:-1], self.bounds[1:])]
@@ -385,8 +382,6 @@ class GroupedIQL:
     def load_agent(self, i: int, single: IQL) -> None:
         gi, j = self.slots[i]
         self.groups[gi].load_agent(j, single)
-        if single.dropout_generator is not None:
-            self.groups[gi].dropout_generators[j].set_state(single.dropout_generator.get_state())
 
     def close(self) -> None:
         if self._pool is not None:
