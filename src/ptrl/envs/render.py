@@ -9,6 +9,7 @@ The OpenGL backend is chosen when this module is imported, before MuJoCo creates
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import re
 import subprocess
@@ -124,8 +125,27 @@ def render_state(task: str, qpos: np.ndarray, qvel: np.ndarray, *, width: int = 
         set_mujoco_state(env, qpos, qvel)
         if get_task(task).domain == "locomotion":
             _follow_torso(env)
-        with _renderer_of(env)._get_viewer("rgb_array").opengl_context.as_current():
+        with _current(_renderer_of(env)._get_viewer("rgb_array").opengl_context):
             return np.asarray(env.render(), dtype=np.uint8).copy()
+
+
+@contextlib.contextmanager
+def _current(ctx):
+    """Make `ctx` current in this thread for the block, then release it.
+
+    mujoco >= 4 has `GLContext.as_current()`; the 3.x that robosuite needs (docs/tasks.md) only has
+    `make_current()`, so the release is done here: an EGL context stays bound to the thread that made
+    it current, and a worker thread could not render with it afterwards.
+    """
+    if hasattr(ctx, "as_current"):
+        with ctx.as_current():
+            yield
+        return
+    ctx.make_current()
+    try:
+        yield
+    finally:
+        _release_context()
 
 
 def _renderer_of(env):
