@@ -1,4 +1,5 @@
-"""`ptrl collect`: make D4RL-style datasets (locomotion from SAC, PointMaze from a planner).
+"""`ptrl collect`: make D4RL-style datasets (locomotion from SAC, PointMaze from a planner) and
+robomimic-style ones (robosuite Lift / Can from scripted operators).
 
 `collect(config)` dispatches on the task's domain, checkpoints into a work folder beside the output
 (`<out>.work/`, so a killed run resumes where it stopped) and writes the dataset atomically with
@@ -21,6 +22,12 @@ from ptrl.collect.locomotion import (
     collect_locomotion,
     concat_datasets,
 )
+from ptrl.collect.manipulation import (
+    MANIPULATION_KINDS,
+    ManipulationCollectConfig,
+    collect_manipulation,
+    json_config,
+)
 from ptrl.collect.maze import MAZE_KINDS, PLAY_CELLS, GridPlanner, MazeCollectConfig, collect_maze
 from ptrl.collect.writer import write_d4rl_hdf5, write_dataset
 from ptrl.envs.registry import get_task
@@ -28,8 +35,8 @@ from ptrl.errors import CheckpointError, ConfigError
 from ptrl.rl.buffer import ReplayBuffer
 from ptrl.rl.sac import SACConfig
 
-__all__ = ["LOCOMOTION_KINDS", "MAZE_KINDS", "PLAY_CELLS", "GridPlanner", "LocomotionCollectConfig",
-           "MazeCollectConfig", "collect", "concat_datasets", "export_run", "write_d4rl_hdf5", "write_dataset",
+__all__ = ["LOCOMOTION_KINDS", "MANIPULATION_KINDS", "MAZE_KINDS", "PLAY_CELLS", "GridPlanner",
+           "LocomotionCollectConfig", "ManipulationCollectConfig", "MazeCollectConfig", "collect", "concat_datasets", "export_run", "write_d4rl_hdf5", "write_dataset",
            "work_dir_for"]
 
 
@@ -38,9 +45,11 @@ def work_dir_for(out: str | Path) -> Path:
     return out.parent / (out.name + ".work")
 
 
-def collect(config: LocomotionCollectConfig | MazeCollectConfig, out: str | Path, *, work_dir: str | Path | None = None,
-            sac_config: SACConfig | None = None, keep_work: bool = True) -> dict[str, Any]:
-    """Collect the dataset `config` describes into `out` (.hdf5 D4RL layout, or .npz).
+def collect(config: LocomotionCollectConfig | MazeCollectConfig | ManipulationCollectConfig, out: str | Path, *,
+            work_dir: str | Path | None = None, sac_config: SACConfig | None = None,
+            keep_work: bool = True) -> dict[str, Any]:
+    """Collect the dataset `config` describes into `out` (.hdf5 D4RL layout, or .npz; robosuite
+    tasks write robomimic's hdf5 layout).
 
     Re-running the same command after a kill resumes from `work_dir`; `keep_work=False` deletes
     the work folder (checkpoints, trained policies) once the dataset is written.
@@ -51,6 +60,8 @@ def collect(config: LocomotionCollectConfig | MazeCollectConfig, out: str | Path
         raise ConfigError("output must end in .hdf5, .h5 or .npz", field="out", found=str(out))
     work = Path(work_dir) if work_dir is not None else work_dir_for(out)
     spec = get_task(config.task)
+    if isinstance(config, ManipulationCollectConfig):
+        return _collect_robomimic(config, out, work, keep_work)
     if isinstance(config, MazeCollectConfig):
         ds = collect_maze(config, work)
     else:
@@ -65,6 +76,48 @@ def collect(config: LocomotionCollectConfig | MazeCollectConfig, out: str | Path
     summary = ds.summary()
     summary.pop("metadata", None)
     return {"out": str(out), **summary}
+
+
+def _collect_robomimic(config: ManipulationCollectConfig, out: Path, work: Path, keep_work: bool) -> dict[str, Any]:
+    from ptrl.data.robomimic import load_robomimic_hdf5, write_robomimic_hdf5
+    from ptrl.envs.robosuite import GYM_IDS
+
+    if out.suffix.lower() not in (".hdf5", ".h5"):
+        raise ConfigError("robomimic datasets are hdf5 files", field="out", found=str(out), expected="a .hdf5 path")
+    demos, info = collect_manipulation(config, work)
+    spec = get_task(config.task)
+    env_name = next(k for k, v in GYM_IDS.items() if v == spec.gym_id)
+    env_args = {"env_name": env_name, "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
+                "env_kwargs": {**spec.make_kwargs, "robots": [spec.make_kwargs["robots"]], "has_renderer": False,
+                               "has_offscreen_renderer": False, "use_camera_obs": False, "reward_shaping": False,
+                               "controller": "BASIC (OSC_POSE arm)"}}
+    n = len(demos)
+    valid = list(range(0, n, 10))  # robomimic's 90/10 train/valid split
+    masks: dict[str, list[int]] = {"train": [i for i in range(n) if i % 10], "valid": valid}
+    for i, name in enumerate(info["operators"]):
+        if config.kind == "mh":
+            masks.setdefault(name, []).append(i)
+            masks.setdefault(name.split("_")[0], []).append(i)  # better / okay / worse
+    first = get_env_dims(config.task)
+    meta = {"task": config.task, "kind": config.kind, "generator": "ptrl collect", "collect": json.loads(json_config(config)),
+            "attempts": info["attempts"], "operators": info["operators"], **first}
+    write_robomimic_hdf5(demos, out, env_args=env_args, masks=masks, meta=meta)
+    if not keep_work:
+        shutil.rmtree(work, ignore_errors=True)
+    summary = load_robomimic_hdf5(out).summary()
+    summary.pop("metadata", None)
+    return {"out": str(out), "attempts": int(sum(info["attempts"])), **summary}
+
+
+def get_env_dims(task: str) -> dict[str, int]:
+    """nq / nv of the task's model: robomimic states are (time, qpos, qvel) flattened."""
+    from ptrl.envs.make import make_env
+
+    env = make_env(task)
+    m = env.unwrapped.model
+    dims = {"nq": int(m.nq), "nv": int(m.nv)}
+    env.close()
+    return dims
 
 
 def export_run(run_dir: str | Path, out: str | Path, kind: str = "medium-replay") -> dict[str, Any]:

@@ -292,13 +292,17 @@ def _minari_data_dir(src: Path) -> Path:
 
 # ---------------------------------------------------------------------- dispatch
 def load_dataset(path: str | Path, **kwargs: Any) -> EpisodeDataset:
-    """Load by extension: .npz (ours), .hdf5/.h5 (D4RL layout; `flatten=` etc. pass through), or a
-    Minari dataset folder / id."""
+    """Load by extension: .npz (ours), .hdf5/.h5 (D4RL layout, `flatten=` etc. pass through; or
+    robomimic's layout, `flatten` "none" | "robomimic-qlearning"), or a Minari dataset folder / id."""
     p = Path(path)
     suffix = p.suffix.lower()
     if suffix == ".npz":
         return load_npz(p)
     if suffix in (".hdf5", ".h5"):
+        from ptrl.data.robomimic import is_robomimic_file, load_robomimic_hdf5
+
+        if p.exists() and is_robomimic_file(p):
+            return load_robomimic_hdf5(p, flatten=kwargs.get("flatten", "none"))
         return load_d4rl_hdf5(p, **kwargs)
     if p.is_dir() or not p.suffix:
         return load_minari(p)

@@ -15,10 +15,13 @@ def _ensure_registered(spec: TaskSpec) -> None:
         import gymnasium_robotics
 
         gym.register_envs(gymnasium_robotics)
-    elif spec.requires.startswith("robosuite"):
-        raise ConfigError(f"task '{spec.name}' needs {spec.requires}, which ptrl's default environment does not "
-                          "install (robosuite 1.5 fails with mujoco 3.10 and later; use a separate venv with mujoco==3.9.0)",
-                          field="task", found=spec.name)
+    elif spec.requires == "robosuite":
+        try:
+            from ptrl.envs.robosuite import register
+        except ImportError as exc:  # pragma: no cover - robosuite is a main dependency
+            raise ConfigError(f"task '{spec.name}' needs robosuite 1.5 with mujoco 3.5-3.9 ({exc}); "
+                              "reinstall ptrl with `make venv`", field="task", found=spec.name) from None
+        register()
 
 
 def episode_seed(seed: int, episode: int) -> int:

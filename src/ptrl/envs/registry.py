@@ -44,10 +44,14 @@ def register_task(spec: TaskSpec) -> TaskSpec:
     return spec
 
 
+#: Other names users type for a task (robosuite's own name for Can).
+ALIASES = {"pickplacecan": "can"}
+
+
 def get_task(name: str) -> TaskSpec:
-    """Look a task up by its ptrl name (e.g. 'hopper', 'walker2d', 'pointmaze-medium')."""
+    """Look a task up by its ptrl name (e.g. 'hopper', 'walker2d', 'pointmaze-medium', 'lift')."""
     try:
-        return _TASKS[name]
+        return _TASKS[ALIASES.get(name, name)]
     except KeyError:
         raise ConfigError("unknown task", field="task", found=repr(name), expected=sorted(_TASKS)) from None
 
@@ -82,14 +86,15 @@ for size, lo, hi, steps in (("umaze", 23.85, 161.86, 300), ("medium", 13.13, 277
                            requires="gymnasium-robotics",
                            notes="maze2d-v1 analogue; D4RL's maze2d is a sparse-reward point mass"))
 
-# Robomimic (robosuite). Not importable with ptrl's default mujoco 4.x: robosuite 1.5.2 fails in
-# get_joint_qpos_addr on mujoco 3.10 and later; 3.5-3.9 work (BENCHMARKS.md, "One mujoco").
-# Scores are success rates (0..1); the paper's robomimic tasks are scored by success, so min 0 / max 1. Episode limits: robomimic's PH data.
-register_task(TaskSpec("lift", "Lift", "robomimic", 500, 0.0, 1.0,
-                       make_kwargs={"robots": "Panda", "control_freq": 20},
-                       requires="robosuite==1.5.* with mujoco 3.5-3.9 (separate venv)",
-                       notes="robosuite.make('Lift', robots='Panda'); action 7 (OSC pose + gripper)"))
-register_task(TaskSpec("pickplacecan", "PickPlaceCan", "robomimic", 500, 0.0, 1.0,
-                       make_kwargs={"robots": "Panda", "control_freq": 20},
-                       requires="robosuite==1.5.* with mujoco 3.5-3.9 (separate venv)",
-                       notes="robosuite.make('PickPlaceCan', robots='Panda'); action 7"))
+# Robomimic (robosuite 1.5, which needs mujoco 3.5-3.9: BENCHMARKS.md, "One mujoco"). Gymnasium
+# wrappers in ptrl.envs.robosuite: robomimic's flat low-dim observation, the sparse success reward,
+# episodes end on success. Scores are success rates (min 0 / max 1), as the paper scores robomimic;
+# horizon 500, the official robosuite_train_offline default.
+register_task(TaskSpec("lift", "ptrl/Lift-v0", "robomimic", 500, 0.0, 1.0,
+                       make_kwargs={"robots": "Panda", "control_freq": 20}, requires="robosuite",
+                       notes="robosuite Lift, Panda, OSC pose controller: action 7 (Δ position, Δ rotation, "
+                             "gripper); obs 49 (cube 10 + arm 39); success: cube 4 cm above the table"))
+register_task(TaskSpec("can", "ptrl/PickPlaceCan-v0", "robomimic", 500, 0.0, 1.0,
+                       make_kwargs={"robots": "Panda", "control_freq": 20}, requires="robosuite",
+                       notes="robosuite PickPlaceCan, Panda: action 7; obs 53 (can 14 + arm 39); success: the "
+                             "can in its bin quadrant and not held"))

@@ -47,7 +47,10 @@ def _render_env(task: str, width: int, height: int):
     env = _RENDER_ENVS.get(key)  # callers hold _GL_LOCK
     if env is None:
         spec = get_task(task)
-        env = make_env(spec, render=True, width=width, height=height)
+        if spec.domain == "robomimic":  # two square cameras stacked: the frame is height × height/2
+            env = make_env(spec, render=True, width=height // 2, height=height // 2)
+        else:
+            env = make_env(spec, render=True, width=width, height=height)
         env.reset(seed=0)
         model = _mujoco_model(env)
         model.vis.quality.shadowsize = SHADOW_SIZE
@@ -116,14 +119,21 @@ def gl_available() -> tuple[bool, str]:
 
 def render_state(task: str, qpos: np.ndarray, qvel: np.ndarray, *, width: int = 480, height: int = 480,
                  goal: np.ndarray | None = None) -> np.ndarray:
-    """One frame (h, w, 3) uint8 of a MuJoCo state."""
+    """One frame (h, w, 3) uint8 of a MuJoCo state.
+
+    robomimic tasks (lift, can) show robomimic's two cameras, the front view above the wrist view,
+    each height/2 square, so their frames are (height, height/2, 3) whatever `width` says.
+    """
     with _GL_LOCK:
         env = _render_env(task, width, height)
         if goal is not None and hasattr(env.unwrapped, "update_target_site_pos"):
             env.unwrapped.goal = np.asarray(goal, np.float64)[:2]
             env.unwrapped.update_target_site_pos()
         set_mujoco_state(env, qpos, qvel)
-        if get_task(task).domain == "locomotion":
+        domain = get_task(task).domain
+        if domain == "robomimic":  # robosuite's own renderer, which makes and releases its context
+            return env.unwrapped.render()
+        if domain == "locomotion":
             _follow_torso(env)
         with _current(_renderer_of(env)._get_viewer("rgb_array").opengl_context):
             return np.asarray(env.render(), dtype=np.uint8).copy()
@@ -197,10 +207,13 @@ def render_segment(task: str, dataset, start: int, length: int, *, width: int = 
     rows = range(start, start + length)
     if progress:
         rows = tqdm(rows, desc="render", unit="frame")
-    frames = np.empty((length, height, width, 3), np.uint8)
+    frames = None
     for k, i in enumerate(rows):
-        frames[k] = render_state(task, dataset.qpos[i], dataset.qvel[i], width=width, height=height,
-                                 goal=None if goals is None else goals[i])
+        frame = render_state(task, dataset.qpos[i], dataset.qvel[i], width=width, height=height,
+                             goal=None if goals is None else goals[i])
+        if frames is None:  # the task decides the frame's shape (render_state)
+            frames = np.empty((length, *frame.shape), np.uint8)
+        frames[k] = frame
     if rim_weights is not None:
         frames = add_rim(frames, rim_weights)
     return frames

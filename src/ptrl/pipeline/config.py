@@ -184,9 +184,9 @@ class PipelineConfig:
             raise ConfigError("unknown relabel mode", file=file, field="relabel.mode", found=self.relabel.mode,
                               expected="'last' or 'mean'")
         check_method(self.relabel.normalize, field="relabel.normalize")
-        if self.dataset.flatten not in ("none", "d4rl-qlearning", "d4rl-qlearning-antmaze"):
+        if self.dataset.flatten not in ("none", "d4rl-qlearning", "d4rl-qlearning-antmaze", "robomimic-qlearning"):
             raise ConfigError("unknown flattening", file=file, field="dataset.flatten", found=self.dataset.flatten,
-                              expected="'none', 'd4rl-qlearning' or 'd4rl-qlearning-antmaze'")
+                              expected="'none', 'd4rl-qlearning', 'd4rl-qlearning-antmaze' or 'robomimic-qlearning'")
         if not self.dataset.path and self.dataset.collect is None:
             raise ConfigError("no dataset: give a path or a collect table", file=file, field="dataset",
                               expected="dataset.path = '...' or [dataset.collect]")

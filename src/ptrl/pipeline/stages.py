@@ -19,7 +19,7 @@ import torch
 
 from ptrl.analysis.segments import score_segments
 from ptrl.checkpoint import load_reward_model
-from ptrl.collect import LocomotionCollectConfig, MazeCollectConfig, collect
+from ptrl.collect import LocomotionCollectConfig, ManipulationCollectConfig, MazeCollectConfig, collect
 from ptrl.data.preferences import SKIP, PreferenceSet
 from ptrl.data.queries import QuerySet, sample_queries
 from ptrl.envs.registry import get_task
@@ -76,14 +76,21 @@ def _summary(ds: Any) -> dict[str, Any]:
 
 
 def _collect(spec: CollectSpec, folder: Path) -> Path:
-    """Make the dataset with `ptrl.collect` (SAC for locomotion, the planner for mazes) into `folder`."""
-    cls = LocomotionCollectConfig if get_task(spec.task).domain == "locomotion" else MazeCollectConfig
+    """Make the dataset with `ptrl.collect` (SAC for locomotion, the planner for mazes, scripted
+    operators for robosuite, where `steps` does not apply and `options.demos` sets the size) into `folder`."""
+    domain = get_task(spec.task).domain
     try:
-        cfg = cls(task=spec.task, kind=spec.kind, steps=spec.steps, seed=spec.seed, **spec.options)
+        if domain == "robomimic":
+            cfg = ManipulationCollectConfig(task=spec.task, kind=spec.kind, seed=spec.seed, **spec.options)
+            size = cfg.demos
+        else:
+            cls = LocomotionCollectConfig if domain == "locomotion" else MazeCollectConfig
+            cfg = cls(task=spec.task, kind=spec.kind, steps=spec.steps, seed=spec.seed, **spec.options)
+            size = spec.steps
     except TypeError as exc:
         raise ConfigError(f"unknown collect option ({exc})", field="dataset.collect.options",
                           found=sorted(spec.options)) from None
-    out = folder / f"{spec.task}-{spec.kind}-{spec.steps}.hdf5"
+    out = folder / f"{spec.task}-{spec.kind}-{size}.hdf5"
     collect(cfg, out, work_dir=folder / "work")
     return out
 
