@@ -10,7 +10,9 @@ import typer
 KIND_HELP = ("Locomotion: random | medium-replay (SAC's buffer until the last-10 training return reaches 1/3 of "
              "the D4RL expert score) | medium (rollouts of that policy) | expert (rollouts of a policy trained "
              "--expert-train-steps) | medium-expert (half each) | full-replay (the whole buffer of a --steps run). "
-             "PointMaze: diverse (random starts and goals) | play (hand-picked starts and goals).")
+             "PointMaze: diverse (random starts and goals) | play (hand-picked starts and goals). "
+             "Robosuite (lift, can): ph (one proficient scripted operator, 200 demos) | mh (six operators, "
+             "better / okay / worse, 300 demos), in robomimic's hdf5 layout.")
 
 
 def register(app: typer.Typer) -> None:
@@ -18,7 +20,8 @@ def register(app: typer.Typer) -> None:
 
 
 def collect_cmd(
-    task: Annotated[str, typer.Option(help="ptrl task: hopper, walker2d, halfcheetah, pointmaze-umaze|medium|large.")] = "hopper",
+    task: Annotated[str, typer.Option(help="ptrl task: hopper, walker2d, halfcheetah, pointmaze-umaze|medium|large, "
+                                           "lift, can.")] = "hopper",
     kind: Annotated[str, typer.Option(help=KIND_HELP)] = "medium-replay",
     steps: Annotated[int, typer.Option(help="Rows of a rollout dataset; for medium-replay the cap on SAC env steps "
                                             "(it stops earlier at the 1/3-expert cut); for full-replay the SAC run length.")] = 1_000_000,
@@ -37,6 +40,7 @@ def collect_cmd(
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 10_000,
     keep_work: Annotated[bool, typer.Option(help="Keep the work folder (policies, SAC curve) after writing the dataset.")] = True,
     progress: Annotated[bool, typer.Option(help="Show a progress bar with the current return.")] = True,
+    demos: Annotated[int, typer.Option(help="Robosuite: number of demonstrations (0: robomimic's, ph 200 / mh 300).")] = 0,
     from_run: Annotated[Optional[Path], typer.Option(help="Instead of collecting, export the replay buffer of an existing "
                                                           "SAC run folder (kind medium-replay: up to its recorded cut; "
                                                           "full-replay: everything checkpointed).")] = None,
@@ -46,9 +50,16 @@ def collect_cmd(
     Examples:
       ptrl collect --task hopper --kind medium-replay --steps 400000 --out data/hopper-medium-replay.hdf5
       ptrl collect --task pointmaze-medium --kind diverse --steps 1000000 --out data/pointmaze-medium-diverse.hdf5
+      ptrl collect --task lift --kind mh --out data/lift-mh.hdf5
     A killed run continues where it stopped when the same command is run again.
     """
-    from ptrl.collect import LocomotionCollectConfig, MazeCollectConfig, collect, export_run
+    from ptrl.collect import (
+        LocomotionCollectConfig,
+        ManipulationCollectConfig,
+        MazeCollectConfig,
+        collect,
+        export_run,
+    )
     from ptrl.envs.registry import get_task
     from ptrl.rl.sac import SACConfig
 
@@ -57,7 +68,9 @@ def collect_cmd(
         return
 
     spec = get_task(task)
-    if spec.domain == "maze2d":
+    if spec.domain == "robomimic":
+        cfg = ManipulationCollectConfig(task=spec.name, kind=kind, demos=demos, seed=seed, progress=progress)
+    elif spec.domain == "maze2d":
         cfg = MazeCollectConfig(task=task, kind=kind, steps=steps, seed=seed, action_noise=action_noise,
                                 checkpoint_every=checkpoint_every, progress=progress)
     else:
