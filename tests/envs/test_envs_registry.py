@@ -31,9 +31,11 @@ def test_unknown_task_lists_known_ones():
         get_task("hoper")
 
 
-def test_robosuite_tasks_say_what_they_need():
-    with pytest.raises(ConfigError, match="mujoco 3.5-3.9.*mujoco==3.9.0"):
-        make_env("lift")
+def test_robosuite_tasks_are_registered_with_their_robomimic_settings():
+    lift, can = get_task("lift"), get_task("can")
+    assert get_task("pickplacecan") is can  # robosuite's own name is an alias
+    assert (lift.domain, lift.max_episode_steps, lift.ref_min_score, lift.ref_max_score) == ("robomimic", 500, 0, 1)
+    assert can.normalized_score(1.0) == 100.0  # the score is the success rate in %
 
 
 @pytest.mark.parametrize("name, nq, obs", [("hopper", 6, 11), ("walker2d", 9, 17)])

@@ -9,7 +9,9 @@ reward (1 on the step the task is solved) and an episode ends on success, as rob
 the time limit (horizon 500) is Gymnasium's TimeLimit from `ptrl.envs.make_env`.
 
 `reset(seed=s)` reseeds robosuite's own generator, which draws the object placement and the
-robot's initial joint noise, so an episode is a function of its seed. The MuJoCo state is exposed as
+robot's initial joint noise, so an episode is a function of its seed. The model itself is drawn
+once, from a fixed seed (robosuite sizes Lift's cube at random when it builds the model), so every
+instance of a task is the same robot scene. The MuJoCo state is exposed as
 `model` / `data` / `set_state(qpos, qvel)` like Gymnasium's MuJoCo environments, so datasets store
 qpos/qvel and `ptrl.envs.render` can draw any stored row. `render()` shows the two cameras robomimic
 records, the front `agentview` above the wrist camera `robot0_eye_in_hand` (docs/tasks.md).
@@ -28,6 +30,7 @@ ROBOMIMIC_OBS_KEYS = ("object", "robot0_joint_pos", "robot0_joint_pos_cos", "rob
                       "robot0_joint_vel", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos",
                       "robot0_gripper_qvel")
 CAMERAS = ("agentview", "robot0_eye_in_hand")
+MODEL_SEED = 0  # the seed of robosuite's model-time draws (object sizes)
 GYM_IDS = {"Lift": "ptrl/Lift-v0", "PickPlaceCan": "ptrl/PickPlaceCan-v0"}
 
 
@@ -50,9 +53,12 @@ class RobosuiteEnv(gym.Env):
         self.task, self.render_mode, self.width, self.height, self.cameras = task, render_mode, width, height, cameras
         # ignore_done: Gymnasium's TimeLimit ends episodes; hard_reset=False keeps one MjModel for the
         # env's life, so stored states and cached renderers stay valid across resets.
+        # robosuite draws some object sizes (Lift's cube: 2.0-2.2 cm) from its generator when it builds
+        # the model; a fixed seed there makes every env instance the same scene (resets reseed it)
         self._env = robosuite.make(task, robots=robots, control_freq=control_freq, has_renderer=False,
                                    has_offscreen_renderer=render_mode is not None, use_camera_obs=False,
-                                   reward_shaping=False, ignore_done=True, hard_reset=False, horizon=10**9)
+                                   reward_shaping=False, ignore_done=True, hard_reset=False, horizon=10**9,
+                                   seed=MODEL_SEED)
         obs = self._env.reset()
         dim = robomimic_obs(obs).shape[0]
         low, high = self._env.action_spec

@@ -5,12 +5,20 @@
 """
 from ptrl.teachers.base import Teacher
 from ptrl.teachers.bpref import BPrefTeacher
-from ptrl.teachers.criteria import CriterionTeacher, calibrate_tie_frac, human_teacher, locomotion_score, maze_score
+from ptrl.teachers.criteria import (
+    CriterionTeacher,
+    calibrate_tie_frac,
+    human_teacher,
+    locomotion_score,
+    manipulation_score,
+    maze_score,
+)
 from ptrl.teachers.oracle import OracleTeacher
 from ptrl.teachers.registry import available_teachers, make_teacher, register_teacher
 from ptrl.teachers.spec import parse_spec
 from ptrl.teachers.tasks import default_criterion, task_statistics
 
 __all__ = ["BPrefTeacher", "CriterionTeacher", "OracleTeacher", "Teacher", "available_teachers", "calibrate_tie_frac",
-           "default_criterion", "human_teacher", "locomotion_score", "make_teacher", "maze_score", "parse_spec",
+           "default_criterion", "human_teacher", "locomotion_score", "make_teacher", "manipulation_score", "maze_score",
+           "parse_spec",
            "register_teacher", "task_statistics"]

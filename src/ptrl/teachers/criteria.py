@@ -3,7 +3,7 @@
 The paper's human teachers were told (Kim et al. 2023, appendix C): Hopper / Walker2d — prefer the
 segment that moves further forward with less energy; a segment in which the agent falls or lands
 unsteadily is worse. Mazes — prefer progress toward the goal; flipping, hovering in place or moving
-away is worse. Each criterion below scores ONE segment from its whole trajectory (distance, final
+away is worse. Robosuite — prioritise grasping the object, then how far it moved. Each criterion below scores ONE segment from its whole trajectory (distance, final
 distance to goal, "did it ever fall"), which no sum of per-step rewards expresses exactly.
 
 A criterion is a plain function `criterion(segment: dict) -> float` (higher is better) over the
@@ -98,6 +98,34 @@ def maze_score(segment: Mapping[str, np.ndarray], hover_distance: float = 0.5, h
     return progress - hover_penalty * float(path < hover_distance) - flip_penalty * float(flipped)
 
 
+#: Where robomimic's flat observation (ptrl.envs.robosuite.ROBOMIMIC_OBS_KEYS) keeps the object's
+#: position and its offset to the gripper: robosuite orders Lift's object block (cube pos, quat,
+#: gripper→cube) and Can's (can→gripper pos, quat, can pos, quat) differently.
+OBJECT_LAYOUT = {"lift": (slice(0, 3), slice(7, 10)), "can": (slice(7, 10), slice(0, 3))}
+EEF_POS = slice(-11, -8)      # robot0_eef_pos, before eef_quat (4) and the gripper's qpos (2) / qvel (2)
+GRIPPER_QPOS = slice(-4, -2)
+
+
+def manipulation_score(segment: Mapping[str, np.ndarray], task: str = "lift", grasp_weight: float = 1.0,
+                       grasp_distance: float = 0.02, closed_below: float = 0.07) -> float:
+    """grasp_weight · (fraction of steps holding the object) + how far the object moved (m).
+
+    The paper's instructions for robosuite (appendix C): prioritise grasping the object; if nearly
+    tied, prefer the segment in which the object moved further. Holding = the object's centre within
+    `grasp_distance` of the gripper and the fingers closing (opening < `closed_below`; 0.079 open).
+    With the default weight, 10 % more time holding outweighs 10 cm of object motion.
+    """
+    if task not in OBJECT_LAYOUT:
+        raise ConfigError("unknown robosuite task for the manipulation criterion", field="task", found=task,
+                          expected=sorted(OBJECT_LAYOUT))
+    obs = np.asarray(segment["observations"], np.float64)
+    pos, offset = OBJECT_LAYOUT[task]
+    opening = obs[:, GRIPPER_QPOS][:, 0] - obs[:, GRIPPER_QPOS][:, 1]
+    held = (np.linalg.norm(obs[:, offset], axis=1) < grasp_distance) & (opening < closed_below)
+    moved = float(np.linalg.norm(obs[-1, pos] - obs[0, pos]))
+    return grasp_weight * float(held.mean()) + moved
+
+
 @dataclasses.dataclass(frozen=True)
 class CriterionTeacher:
     """y = 1 if score(σ¹) − score(σ⁰) > margin, 0 if score(σ⁰) − score(σ¹) > margin, else 0.5 (equal).
@@ -184,6 +212,9 @@ HUMAN_TEACHERS: dict[str, HumanTeacherSpec] = {
     "walker2d-human": HumanTeacherSpec(locomotion_score, {"body": WALKER2D}, 0.05, tie_frac=0.2),
     "antmaze-human": HumanTeacherSpec(maze_score, {"hover_distance": 0.5}, 0.1),
     "pointmaze-human": HumanTeacherSpec(maze_score, {"hover_distance": 0.1, "flip_penalty": 0.0}, 0.05),
+    # robosuite: a tie when neither segment holds the object longer and it moved within 1 cm as far
+    "lift-human": HumanTeacherSpec(manipulation_score, {"task": "lift"}, 0.01),
+    "can-human": HumanTeacherSpec(manipulation_score, {"task": "can"}, 0.01),
 }
 
 
