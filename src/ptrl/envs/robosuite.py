@@ -34,6 +34,18 @@ MODEL_SEED = 0  # the seed of robosuite's model-time draws (object sizes)
 GYM_IDS = {"Lift": "ptrl/Lift-v0", "PickPlaceCan": "ptrl/PickPlaceCan-v0"}
 
 
+def _quiet_robosuite() -> None:
+    """Drop robosuite's import-time notes (robots and IK solvers ptrl does not use) and its INFO line
+    per controller load; its errors still show. A filter on the logger survives robosuite's own setup."""
+    log = logging.getLogger("robosuite_logs")
+    if not any(getattr(f, "_ptrl", False) for f in log.filters):
+        def keep(record: logging.LogRecord) -> bool:
+            return record.levelno >= logging.ERROR
+
+        keep._ptrl = True  # type: ignore[attr-defined]
+        log.addFilter(keep)
+
+
 def robomimic_obs(obs: dict[str, np.ndarray], keys: tuple[str, ...] = ROBOMIMIC_OBS_KEYS) -> np.ndarray:
     """One flat float64 vector of robosuite's observation dict, in robomimic's key order."""
     return np.concatenate([np.asarray(obs["object-state" if k == "object" else k], np.float64).ravel()
@@ -47,9 +59,9 @@ class RobosuiteEnv(gym.Env):
 
     def __init__(self, task: str, robots: str = "Panda", control_freq: int = 20, render_mode: str | None = None,
                  width: int = 256, height: int = 256, cameras: tuple[str, ...] = CAMERAS) -> None:
+        _quiet_robosuite()
         import robosuite
 
-        logging.getLogger("robosuite_logs").setLevel(logging.WARNING)  # one INFO line per controller load
         self.task, self.render_mode, self.width, self.height, self.cameras = task, render_mode, width, height, cameras
         # ignore_done: Gymnasium's TimeLimit ends episodes; hard_reset=False keeps one MjModel for the
         # env's life, so stored states and cached renderers stay valid across resets.
