@@ -98,3 +98,24 @@ def test_render_from_worker_threads_matches_main_thread(hopper):
     np.testing.assert_array_equal(outs[0], main)
     np.testing.assert_array_equal(outs[1], main)
     assert np.abs(outs[2].astype(int) - main).mean() > 1.0
+
+
+@needs_gl
+def test_robosuite_frames_show_both_cameras_from_any_thread():
+    import concurrent.futures as cf
+
+    from ptrl.envs.make import make_env, mujoco_state
+
+    env = make_env("lift")
+    env.reset(seed=0)
+    states = [mujoco_state(env)]
+    for _ in range(15):
+        env.step(np.r_[0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0])  # the arm rises
+    states.append(mujoco_state(env))
+    env.close()
+    main = render.render_state("lift", *states[0], height=64)
+    assert main.shape == (64, 32, 3)  # agentview above the wrist camera, each 32 × 32
+    with cf.ThreadPoolExecutor(2) as ex:
+        outs = list(ex.map(lambda s: render.render_state("lift", *s, height=64), [states[0], states[1]]))
+    np.testing.assert_array_equal(outs[0], main)
+    assert np.abs(outs[1][32:].astype(int) - main[32:]).mean() > 1.0  # the wrist view moved with the arm

@@ -176,3 +176,50 @@ def test_tie_rule_options_and_specs():
         make_teacher("hopper-human:tie_margin=0.1,tie_frac=0.2")
     with pytest.raises(ConfigError, match="no calibrated relative tie rule"):
         make_teacher("antmaze-human:ties=relative")
+
+
+def _manip_segment(task: str, held: np.ndarray, obj_path: np.ndarray) -> dict:
+    """A robomimic-layout observation (H, 49 or 53) with the object at obj_path and the gripper
+    on it, fingers closed, where held is true (10 cm away, open, elsewhere)."""
+    from ptrl.teachers.criteria import OBJECT_LAYOUT
+
+    h = len(held)
+    obs = np.zeros((h, 49 if task == "lift" else 53))
+    pos, offset = OBJECT_LAYOUT[task]
+    obs[:, pos] = obj_path
+    obs[:, offset] = np.where(held[:, None], 0.005, 0.1)
+    obs[:, -4] = np.where(held, 0.02, 0.04)
+    obs[:, -3] = np.where(held, -0.02, -0.04)
+    return {"observations": obs, "actions": np.zeros((h, 7)), "rewards": np.zeros(h), "terminals": np.zeros(h, bool)}
+
+
+@pytest.mark.parametrize("task", ["lift", "can"])
+def test_manipulation_prefers_grasping_then_object_motion(task):
+    from ptrl.teachers import manipulation_score
+
+    still = np.zeros((20, 3))
+    pushed = np.linspace(0, 0.3, 20)[:, None] * np.array([1.0, 0, 0])  # 30 cm along x, never held
+    lifted = np.linspace(0, 0.05, 20)[:, None] * np.array([0, 0, 1.0])
+    half = np.arange(20) >= 10
+    grasp = _manip_segment(task, half, lifted)
+    push = _manip_segment(task, np.zeros(20, bool), pushed)
+    nothing = _manip_segment(task, np.zeros(20, bool), still)
+    # holding half the time outranks pushing the object 30 cm: grasping comes first (appendix C)
+    assert manipulation_score(grasp, task) == pytest.approx(0.5 + 0.05)
+    assert manipulation_score(grasp, task) > manipulation_score(push, task) > manipulation_score(nothing, task)
+    # an open hand next to the object is not a grasp
+    open_hand = _manip_segment(task, half, lifted)
+    open_hand["observations"][:, -4], open_hand["observations"][:, -3] = 0.04, -0.04
+    assert manipulation_score(open_hand, task) == pytest.approx(0.05)
+
+
+def test_manipulation_teacher_ties_when_nothing_happens():
+    starts = np.array([0, 20, 40])
+    rows = [_manip_segment("lift", np.zeros(20, bool), np.zeros((20, 3))),
+            _manip_segment("lift", np.zeros(20, bool), np.linspace(0, 0.005, 20)[:, None] * [1, 0, 0]),
+            _manip_segment("lift", np.arange(20) > 5, np.zeros((20, 3)))]
+    obs = np.concatenate([r["observations"] for r in rows]).astype(np.float32)
+    ds = EpisodeDataset.from_arrays(obs, np.zeros((60, 7), np.float32), np.zeros(60, np.float32), np.zeros(60, bool))
+    q = QuerySet(starts_0=starts[[0, 0]], starts_1=starts[[1, 2]], segment_length=20)
+    labels = make_teacher("lift-human").label(ds, q).labels
+    np.testing.assert_array_equal(labels, [0.5, 1.0])  # 5 mm of drift is a tie; a grasp wins

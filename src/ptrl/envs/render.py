@@ -9,6 +9,7 @@ The OpenGL backend is chosen when this module is imported, before MuJoCo creates
 """
 from __future__ import annotations
 
+import atexit
 import contextlib
 import hashlib
 import re
@@ -49,6 +50,9 @@ def _render_env(task: str, width: int, height: int):
         spec = get_task(task)
         if spec.domain == "robomimic":  # two square cameras stacked: the frame is height × height/2
             env = make_env(spec, render=True, width=height // 2, height=height // 2)
+            # robosuite terminates the (shared) EGL display at exit; close every render env before
+            # that, or their contexts fail noisily in __del__ (atexit runs last-registered first)
+            atexit.register(close_renderers)
         else:
             env = make_env(spec, render=True, width=width, height=height)
         env.reset(seed=0)
