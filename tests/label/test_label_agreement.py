@@ -47,6 +47,7 @@ def test_report_skips_are_left_out_and_teacher_compared():
 
 def test_default_instructions_per_task():
     assert "forward" in default_instructions("hopper") and default_instructions("walker2d").startswith("Walker2d")
+    assert "grasping" in default_instructions("lift") and "can" in default_instructions("pickplacecan")
     assert "flipping" in default_instructions("antmaze-medium") and "goal" in default_instructions("pointmaze-umaze")
     with pytest.raises(ConfigError, match="non-empty string"):
         default_instructions("")

@@ -3,7 +3,8 @@
 The criteria follow the Preference Transformer paper's account of what its human teachers were told
 (Kim et al., ICLR 2023, appendix C): locomotion: the agent that moves forward further and runs
 better, falls and unsteady landings ranked lower; mazes: progress toward the goal, flipping,
-hovering or moving away ranked lower. The appendix text itself was not at hand offline, so the
+hovering or moving away ranked lower; robosuite: grasping first, and if nearly tied, how far the
+object moved. The appendix text itself was not at hand offline, so the
 wording is ours, not a quotation. A project replaces it with `ptrl serve --instructions FILE`.
 """
 from __future__ import annotations
@@ -32,11 +33,24 @@ Watch both clips to the end, then pick the one where the agent gets closer to th
 ANTMAZE = "AntMaze: a four-legged ant that should walk through the maze to the goal.\n" + MAZE
 POINTMAZE = "PointMaze: a ball that should roll through the maze to the goal.\n" + MAZE
 
+MANIPULATION = """\
+Each clip shows two cameras: the front view on top, the camera on the robot's wrist below.
+Watch both clips to the end, then pick the one where the robot does better with the {object}.
+- First priority: grasping. Prefer the clip in which the gripper holds the {object} (closed around it) for longer.
+- If both grasp about equally (or neither grasps), prefer the clip in which the {object} moved further.
+- Knocking the {object} over, pushing it away or dropping it ranks a clip lower.
+- Press "equal" only when both clips are alike on both counts; press "skip" when a clip does not play or you cannot judge it.
+"""
+
+LIFT = "Lift: a robot arm that should pick up the red cube and lift it.\n" + MANIPULATION.format(object="cube")
+CAN = "Can: a robot arm that should pick up the can and place it in its bin.\n" + MANIPULATION.format(object="can")
+
 GENERIC = """\
 Watch both clips to the end and pick the one that does the task better. Press "equal" when you cannot tell them apart and "skip" when you cannot judge a pair.
 """
 
-_BY_TASK = {"hopper": HOPPER, "walker2d": WALKER2D, "halfcheetah": HALFCHEETAH}
+_BY_TASK = {"hopper": HOPPER, "walker2d": WALKER2D, "halfcheetah": HALFCHEETAH, "lift": LIFT, "can": CAN,
+            "pickplacecan": CAN}
 
 
 def default_instructions(task: str) -> str:
