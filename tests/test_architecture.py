@@ -200,6 +200,8 @@ def test_functions_stay_short():
 #: so `ptrl --help` and a mistyped option answer at once).
 LAZY_IMPORTS = {
     "ptrl.envs.render": "chooses the OpenGL backend when imported; only code that renders should",
+    "ptrl.envs.robosuite": "chooses the OpenGL backend too (before robosuite picks its own); only code that "
+                           "makes a robosuite task should",
 }
 
 

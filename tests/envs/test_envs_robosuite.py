@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ptrl.data import robomimic
 from ptrl.envs.make import make_env, mujoco_state, set_mujoco_state
 from ptrl.envs.robosuite import ROBOMIMIC_OBS_KEYS, robomimic_obs
 
@@ -21,7 +22,7 @@ def test_observation_is_robomimics_keys_in_order(lift):
     assert obs.shape == (49,) == lift.observation_space.shape and info == {"success": False}
     np.testing.assert_array_equal(obs[:10], raw["object-state"])
     np.testing.assert_array_equal(obs[-4:], np.r_[raw["robot0_gripper_qpos"], raw["robot0_gripper_qvel"]])
-    assert robomimic_obs(raw).shape == (49,) and ROBOMIMIC_OBS_KEYS[0] == "object"
+    assert robomimic_obs(raw).shape == (49,) and ROBOMIMIC_OBS_KEYS == robomimic.ROBOMIMIC_OBS_KEYS
     assert lift.action_space.shape == (7,) and lift.spec.max_episode_steps == 500
 
 
@@ -56,4 +57,12 @@ def test_can_has_its_own_object_block():
     raw = env.unwrapped.robosuite_env._get_observations(force_update=True)
     assert obs.shape == (53,)
     np.testing.assert_array_equal(obs[7:10], raw["Can_pos"])  # robosuite puts can→gripper first
+    env.close()
+
+
+@pytest.mark.parametrize("env_name", sorted(robomimic.MODEL_DIMS))
+def test_the_reader_knows_each_scenes_state_size(env_name):
+    env = make_env(robomimic.TASK_OF_ENV[env_name])
+    m = env.unwrapped.model
+    assert (m.nq, m.nv) == robomimic.MODEL_DIMS[env_name]
     env.close()

@@ -26,6 +26,7 @@ app = typer.Typer(
 _STAGES: list[str] = [
     "data",
     "collect",
+    "antmaze",
     "render",
     "train",
     "relabel",

@@ -10,7 +10,7 @@ import typer
 KIND_HELP = ("Locomotion: random | medium-replay (SAC's buffer until the last-10 training return reaches 1/3 of "
              "the D4RL expert score) | medium (rollouts of that policy) | expert (rollouts of a policy trained "
              "--expert-train-steps) | medium-expert (half each) | full-replay (the whole buffer of a --steps run). "
-             "PointMaze: diverse (random starts and goals) | play (hand-picked starts and goals). "
+             "PointMaze and AntMaze: diverse (random starts and goals) | play (hand-picked starts and goals). "
              "Robosuite (lift, can): ph (one proficient scripted operator, 200 demos) | mh (six operators, "
              "better / okay / worse, 300 demos), in robomimic's hdf5 layout.")
 
@@ -40,6 +40,8 @@ def collect_cmd(
     checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 10_000,
     keep_work: Annotated[bool, typer.Option(help="Keep the work folder (policies, SAC curve) after writing the dataset.")] = True,
     progress: Annotated[bool, typer.Option(help="Show a progress bar with the current return.")] = True,
+    controller: Annotated[Optional[Path], typer.Option(help="AntMaze: controller.safetensors (or its run folder) from "
+                                                            "`ptrl ant-controller train`.")] = None,
     demos: Annotated[int, typer.Option(help="Robosuite: number of demonstrations (0: robomimic's, ph 200 / mh 300).")] = 0,
     from_run: Annotated[Optional[Path], typer.Option(help="Instead of collecting, export the replay buffer of an existing "
                                                           "SAC run folder (kind medium-replay: up to its recorded cut; "
@@ -51,9 +53,11 @@ def collect_cmd(
       ptrl collect --task hopper --kind medium-replay --steps 400000 --out data/hopper-medium-replay.hdf5
       ptrl collect --task pointmaze-medium --kind diverse --steps 1000000 --out data/pointmaze-medium-diverse.hdf5
       ptrl collect --task lift --kind mh --out data/lift-mh.hdf5
+      ptrl collect --task antmaze-medium --kind play --controller controllers/ant --out data/antmaze-medium-play.hdf5
     A killed run continues where it stopped when the same command is run again.
     """
     from ptrl.collect import (
+        AntMazeCollectConfig,
         LocomotionCollectConfig,
         ManipulationCollectConfig,
         MazeCollectConfig,
@@ -68,7 +72,10 @@ def collect_cmd(
         return
 
     spec = get_task(task)
-    if spec.domain == "robomimic":
+    if spec.domain == "antmaze":
+        cfg = AntMazeCollectConfig(task=task, kind=kind, steps=steps, seed=seed, controller=str(controller or ""),
+                                   action_noise=action_noise, checkpoint_every=checkpoint_every, progress=progress)
+    elif spec.domain == "robomimic":
         cfg = ManipulationCollectConfig(task=spec.name, kind=kind, demos=demos, seed=seed, progress=progress)
     elif spec.domain == "maze2d":
         cfg = MazeCollectConfig(task=task, kind=kind, steps=steps, seed=seed, action_noise=action_noise,

@@ -1,4 +1,5 @@
-"""`ptrl collect`: make D4RL-style datasets (locomotion from SAC, PointMaze from a planner) and
+"""`ptrl collect`: make D4RL-style datasets (locomotion from SAC, PointMaze from a planner, AntMaze
+from the planner and a learned ant controller) and
 robomimic-style ones (robosuite Lift / Can from scripted operators).
 
 `collect(config)` dispatches on the task's domain, checkpoints into a work folder beside the output
@@ -15,6 +16,7 @@ from typing import Any
 
 import torch
 
+from ptrl.collect.antmaze import AntMazeCollectConfig, collect_antmaze
 from ptrl.collect.locomotion import (
     LOCOMOTION_KINDS,
     LocomotionCollectConfig,
@@ -30,12 +32,14 @@ from ptrl.collect.manipulation import (
 )
 from ptrl.collect.maze import MAZE_KINDS, PLAY_CELLS, GridPlanner, MazeCollectConfig, collect_maze
 from ptrl.collect.writer import write_d4rl_hdf5, write_dataset
+from ptrl.data.robomimic import TASK_OF_ENV, load_robomimic_hdf5, write_robomimic_hdf5
+from ptrl.envs.make import make_env
 from ptrl.envs.registry import get_task
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.rl.buffer import ReplayBuffer
 from ptrl.rl.sac import SACConfig
 
-__all__ = ["LOCOMOTION_KINDS", "MANIPULATION_KINDS", "MAZE_KINDS", "PLAY_CELLS", "GridPlanner",
+__all__ = ["AntMazeCollectConfig", "LOCOMOTION_KINDS", "MANIPULATION_KINDS", "MAZE_KINDS", "PLAY_CELLS", "GridPlanner",
            "LocomotionCollectConfig", "ManipulationCollectConfig", "MazeCollectConfig", "collect", "concat_datasets", "export_run", "write_d4rl_hdf5", "write_dataset",
            "work_dir_for"]
 
@@ -45,7 +49,8 @@ def work_dir_for(out: str | Path) -> Path:
     return out.parent / (out.name + ".work")
 
 
-def collect(config: LocomotionCollectConfig | MazeCollectConfig | ManipulationCollectConfig, out: str | Path, *,
+def collect(config: LocomotionCollectConfig | MazeCollectConfig | ManipulationCollectConfig | AntMazeCollectConfig,
+            out: str | Path, *,
             work_dir: str | Path | None = None, sac_config: SACConfig | None = None,
             keep_work: bool = True) -> dict[str, Any]:
     """Collect the dataset `config` describes into `out` (.hdf5 D4RL layout, or .npz; robosuite
@@ -62,7 +67,9 @@ def collect(config: LocomotionCollectConfig | MazeCollectConfig | ManipulationCo
     spec = get_task(config.task)
     if isinstance(config, ManipulationCollectConfig):
         return _collect_robomimic(config, out, work, keep_work)
-    if isinstance(config, MazeCollectConfig):
+    if isinstance(config, AntMazeCollectConfig):
+        ds = collect_antmaze(config, work)
+    elif isinstance(config, MazeCollectConfig):
         ds = collect_maze(config, work)
     else:
         if spec.domain != "locomotion":
@@ -79,14 +86,11 @@ def collect(config: LocomotionCollectConfig | MazeCollectConfig | ManipulationCo
 
 
 def _collect_robomimic(config: ManipulationCollectConfig, out: Path, work: Path, keep_work: bool) -> dict[str, Any]:
-    from ptrl.data.robomimic import load_robomimic_hdf5, write_robomimic_hdf5
-    from ptrl.envs.robosuite import GYM_IDS
-
     if out.suffix.lower() not in (".hdf5", ".h5"):
         raise ConfigError("robomimic datasets are hdf5 files", field="out", found=str(out), expected="a .hdf5 path")
     demos, info = collect_manipulation(config, work)
     spec = get_task(config.task)
-    env_name = next(k for k, v in GYM_IDS.items() if v == spec.gym_id)
+    env_name = next(env for env, task in TASK_OF_ENV.items() if task == spec.name)
     env_args = {"env_name": env_name, "type": 1,  # robomimic's EnvType.ROBOSUITE_TYPE
                 "env_kwargs": {**spec.make_kwargs, "robots": [spec.make_kwargs["robots"]], "has_renderer": False,
                                "has_offscreen_renderer": False, "use_camera_obs": False, "reward_shaping": False,
@@ -111,8 +115,6 @@ def _collect_robomimic(config: ManipulationCollectConfig, out: Path, work: Path,
 
 def get_env_dims(task: str) -> dict[str, int]:
     """nq / nv of the task's model: robomimic states are (time, qpos, qvel) flattened."""
-    from ptrl.envs.make import make_env
-
     env = make_env(task)
     m = env.unwrapped.model
     dims = {"nq": int(m.nq), "nv": int(m.nv)}

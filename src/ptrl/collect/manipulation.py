@@ -18,11 +18,17 @@ success, as a person presses "done" a moment later. Docs: docs/tasks.md, "Robosu
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
+from ptrl.data.robomimic import ROBOMIMIC_OBS_KEYS
+from ptrl.envs.make import episode_seed, make_env
 from ptrl.errors import ConfigError
+from ptrl.io import atomic_path
 
 MANIPULATION_KINDS = ("ph", "mh")
 #: robomimic's sizes: Lift and Can, ph 200 demos, mh 300 (6 operators × 50).
@@ -223,8 +229,6 @@ class ManipulationCollectConfig:
 def record_demo(env, task: str, operator: Operator, seed: int, horizon: int) -> dict[str, np.ndarray] | None:
     """One attempt from reset(seed): per-step robosuite observation keys, actions, states, rewards and
     robomimic's dones (done_mode 2: success, or the last step); None if it never succeeded."""
-    from ptrl.envs.robosuite import ROBOMIMIC_OBS_KEYS
-
     rs = env.unwrapped.robosuite_env
     env.reset(seed=seed)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 1]))
@@ -268,13 +272,6 @@ def record_demo(env, task: str, operator: Operator, seed: int, horizon: int) -> 
 
 def collect_manipulation(cfg: ManipulationCollectConfig, work) -> tuple[list[dict[str, np.ndarray]], dict]:
     """All demos (resuming from `work/demos.npz`) and the collection's attributes (operators, attempts)."""
-    from pathlib import Path
-
-    from tqdm import tqdm
-
-    from ptrl.envs.make import episode_seed, make_env
-    from ptrl.io import atomic_path
-
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     ckpt = work / "demos.npz"
@@ -317,8 +314,6 @@ def collect_manipulation(cfg: ManipulationCollectConfig, work) -> tuple[list[dic
 
 
 def json_config(cfg: ManipulationCollectConfig) -> str:
-    import json
-
     d = dataclasses.asdict(cfg)
     d.pop("progress")
     d.pop("checkpoint_every")

@@ -27,6 +27,7 @@ import numpy as np
 
 from ptrl.data._npzio import read_npz, require, write_npz
 from ptrl.data.episodes import EpisodeDataset, split_episodes
+from ptrl.data.robomimic import is_robomimic_file, load_robomimic_hdf5
 from ptrl.errors import DataError
 
 DATASET_FORMAT = "ptrl.dataset"
@@ -299,8 +300,6 @@ def load_dataset(path: str | Path, **kwargs: Any) -> EpisodeDataset:
     if suffix == ".npz":
         return load_npz(p)
     if suffix in (".hdf5", ".h5"):
-        from ptrl.data.robomimic import is_robomimic_file, load_robomimic_hdf5
-
         if p.exists() and is_robomimic_file(p):
             return load_robomimic_hdf5(p, flatten=kwargs.get("flatten", "none"))
         return load_d4rl_hdf5(p, **kwargs)

@@ -26,8 +26,14 @@ from ptrl.errors import DataError
 from ptrl.io import atomic_path
 
 ROBOMIMIC_FLATTEN = ("none", "robomimic-qlearning")
+#: The official reader's observation: these robomimic keys, concatenated in this order.
+ROBOMIMIC_OBS_KEYS = ("object", "robot0_joint_pos", "robot0_joint_pos_cos", "robot0_joint_pos_sin",
+                      "robot0_joint_vel", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos",
+                      "robot0_gripper_qvel")
 #: robosuite env name → ptrl task
 TASK_OF_ENV = {"Lift": "lift", "PickPlaceCan": "can"}
+#: (nq, nv) of those scenes with the Panda arm, for robomimic files that do not say (tests/envs checks them)
+MODEL_DIMS = {"Lift": (16, 15), "PickPlaceCan": (37, 33)}
 
 
 def is_robomimic_file(path: str | Path) -> bool:
@@ -45,8 +51,6 @@ def demo_names(f: h5py.File) -> list[str]:
 def load_robomimic_hdf5(path: str | Path, flatten: str = "none", *,
                         obs_keys: Sequence[str] | None = None) -> EpisodeDataset:
     """One EpisodeDataset row per step, one episode per demo; see the module docstring for the order."""
-    from ptrl.envs.robosuite import ROBOMIMIC_OBS_KEYS
-
     path = Path(path)
     keys = tuple(obs_keys or ROBOMIMIC_OBS_KEYS)
     if flatten not in ROBOMIMIC_FLATTEN:
@@ -120,19 +124,11 @@ def _json_attr(group: h5py.Group, name: str, path: Path) -> dict[str, Any]:
 
 
 def _state_dims(env_args: dict, meta: dict, path: Path) -> tuple[int | None, int | None]:
-    """(nq, nv): ptrl writes them; for another robomimic file, ask the task's model."""
+    """(nq, nv): ptrl writes them; for another robomimic file, the known Panda scenes'."""
     if "nq" in meta and "nv" in meta:
         return int(meta["nq"]), int(meta["nv"])
-    task = TASK_OF_ENV.get(env_args.get("env_name", ""))
-    if task is None:
-        return None, None  # an env ptrl cannot build: no qpos/qvel, so no video (plots still work)
-    from ptrl.envs.make import make_env
-
-    env = make_env(task)
-    m = env.unwrapped.model
-    dims = int(m.nq), int(m.nv)
-    env.close()
-    return dims
+    # an env ptrl does not know: no qpos/qvel, so no video (plots still work)
+    return MODEL_DIMS.get(env_args.get("env_name", ""), (None, None))
 
 
 def write_robomimic_hdf5(demos: Sequence[dict[str, np.ndarray]], path: str | Path, *, env_args: dict,

@@ -26,11 +26,13 @@ import numpy as np
 
 import ptrl.envs.gl  # noqa: F401  (MUJOCO_GL / PYOPENGL_PLATFORM before robosuite picks its own)
 
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+MODEL_SEED = 0  # the seed of robosuite's model-time draws (object sizes)
+#: The official reader's observation keys, in order (ptrl.data.robomimic reads files with the same
+#: tuple; envs and data sit side by side, so each holds it and a test checks they agree).
 ROBOMIMIC_OBS_KEYS = ("object", "robot0_joint_pos", "robot0_joint_pos_cos", "robot0_joint_pos_sin",
                       "robot0_joint_vel", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos",
                       "robot0_gripper_qvel")
-CAMERAS = ("agentview", "robot0_eye_in_hand")
-MODEL_SEED = 0  # the seed of robosuite's model-time draws (object sizes)
 GYM_IDS = {"Lift": "ptrl/Lift-v0", "PickPlaceCan": "ptrl/PickPlaceCan-v0"}
 
 
