@@ -69,7 +69,8 @@ class AppTeacher:
               rng: np.random.Generator | None = None) -> PreferenceSet:
         database = Database(self.db)
         stage = int(queries.metadata.get("stage", 0))
-        name = f"{self.project_prefix}-stage{stage}"
+        # PEBBLE's feedback stages are "<prefix>-stage<k>"; the offline pipeline names each round's project
+        name = str(queries.metadata.get("project") or f"{self.project_prefix}-stage{stage}")
         project = store.open_project(
             database, name=name, task=self.task, starts_0=queries.starts_0, starts_1=queries.starts_1,
             segment_length=queries.segment_length, dataset_fingerprint=dataset.fingerprint,
@@ -82,7 +83,7 @@ class AppTeacher:
             tokens["annotator1"] = store.add_annotator(database, "annotator1")[1]
         server = self._start_server(database, project, dataset) if self.serve else None
         base = f"http://{self.host}:{self.port}"
-        self.log(f"PEBBLE stage {stage}: {len(queries)} queries waiting in project {name!r} ({self.db})")
+        self.log(f"{len(queries)} queries waiting in project {name!r} ({self.db})")
         if server is not None:
             self.log(f"  label at {base}/  (annotators log in with a one-time link, or paste their token at {base}/login)")
         else:

@@ -15,6 +15,7 @@ from ptrl.device import resolve_device
 from ptrl.envs.registry import get_task
 from ptrl.errors import ConfigError
 from ptrl.relabel.normalize import check_method
+from ptrl.training.active import SAMPLERS, WEIGHT_SAMPLERS
 
 __all__ = ["CollectSpec", "DatasetConfig", "EvaluateConfig", "IQLStageConfig", "LEARNED_METHODS", "METHODS",
            "PipelineConfig", "QueriesConfig", "RelabelConfig", "ReportConfig", "RewardConfig", "TeacherConfig",
@@ -59,6 +60,34 @@ class QueriesConfig:
     segment_length: int = 100  # paper §5.1: H = 100
     heldout: int = 100  # ptrl addition: extra queries never trained on, for accuracy and Figure 3
     seed: int = 0  # one query set for all seeds, as the paper's single human-labelled set
+    # Active selection in rounds (docs/pipeline.md, "Query rounds"; `ptrl.pipeline.rounds`). rounds = 1
+    # is the paper's one uniform draw and leaves every stage key as it was before these keys existed.
+    sampler: str = "uniform"  # rounds 2..R: uniform | disagreement | entropy | importance | importance-cut
+    rounds: int = 1  # query → label → retrain rounds; round 1 is uniform
+    per_round: int = 0  # queries added by each round after the first; 0: num_queries split evenly
+    pool: int = 0  # candidate pairs scored per round; 0: 10 · per_round (B-Pref's default)
+    diversity: int = 0  # > 0: k-center among the top diversity · per_round (B-Pref's kcenter_*); 0: off
+    members: int = 0  # reward models (seeds 0..members-1) scoring the pool; 0: the run's seeds
+    selector: str = ""  # whose models score the pool: "" = pt if listed, else the first learned method
+
+    def round_sizes(self) -> list[int]:
+        """Queries labelled in each round; they add up to num_queries (round 1 takes the remainder)."""
+        if self.rounds <= 1:
+            return [self.num_queries]
+        per = self.per_round or self.num_queries // self.rounds
+        return [self.num_queries - (self.rounds - 1) * per] + [per] * (self.rounds - 1)
+
+    def pool_size(self) -> int:
+        return self.pool or 10 * self.round_sizes()[-1]
+
+    def key_inputs(self) -> dict[str, Any]:
+        """The queries stage's own key inputs: with one round, exactly the fields it always had."""
+        d = dataclasses.asdict(self)
+        return {k: v for k, v in d.items() if k not in ACTIVE_FIELDS} if self.rounds <= 1 else d
+
+
+#: The [queries] keys of active rounds: left out of the queries stage's key when rounds = 1.
+ACTIVE_FIELDS = ("sampler", "rounds", "per_round", "pool", "diversity", "members", "selector")
 
 
 @dataclasses.dataclass
@@ -68,6 +97,9 @@ class TeacherConfig:
     spec: str = "oracle"
     seed: int = 0
     preferences: str = ""  # path to a PreferenceSet file (e.g. imported human labels); skips sampling
+    # spec = "app": people answer in the labelling app; these go to `ptrl.label.teacher.make_app_teacher`
+    # (serve, host, port, k, timeout_s, poll_s, videos, db). Not part of any stage key.
+    app: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass
@@ -187,10 +219,72 @@ class PipelineConfig:
         if self.dataset.flatten not in ("none", "d4rl-qlearning", "d4rl-qlearning-antmaze", "robomimic-qlearning"):
             raise ConfigError("unknown flattening", file=file, field="dataset.flatten", found=self.dataset.flatten,
                               expected="'none', 'd4rl-qlearning', 'd4rl-qlearning-antmaze' or 'robomimic-qlearning'")
+        self._validate_rounds(file)
         if not self.dataset.path and self.dataset.collect is None:
             raise ConfigError("no dataset: give a path or a collect table", file=file, field="dataset",
                               expected="dataset.path = '...' or [dataset.collect]")
         return self
+
+    def _validate_rounds(self, file: str | Path | None) -> None:
+        """The [queries] round keys (docs/pipeline.md, "Query rounds")."""
+        q = self.queries
+        for key, value in (("rounds", q.rounds), ("per_round", q.per_round), ("pool", q.pool),
+                           ("diversity", q.diversity), ("members", q.members)):
+            if value < (1 if key == "rounds" else 0):
+                raise ConfigError("value too small", file=file, field=f"queries.{key}", found=value,
+                                  expected=">= 1" if key == "rounds" else ">= 0")
+        if q.sampler not in SAMPLERS:
+            raise ConfigError("unknown query sampler", file=file, field="queries.sampler", found=repr(q.sampler),
+                              expected=list(SAMPLERS))
+        if q.rounds == 1:
+            if q.sampler != "uniform":
+                raise ConfigError("a sampler other than uniform needs rounds >= 2 (round 1 is always uniform)",
+                                  file=file, field="queries.rounds", found=1, expected=">= 2")
+            return
+        if self.teacher.preferences:
+            raise ConfigError("query rounds need a teacher to ask; a given PreferenceSet cannot answer new queries",
+                              file=file, field="teacher.preferences", found=self.teacher.preferences,
+                              expected="'' with queries.rounds >= 2")
+        sizes = q.round_sizes()
+        if min(sizes) < 1:
+            raise ConfigError("the rounds need more queries than num_queries gives", file=file,
+                              field="queries.per_round", found=f"{q.rounds} rounds × {q.per_round or 'even'}",
+                              expected=f"(rounds - 1) · per_round < num_queries = {q.num_queries}")
+        need = max(sizes[1:]) * max(q.diversity, 1)
+        if q.pool and q.pool < need:
+            raise ConfigError("the candidate pool is smaller than what a round keeps", file=file,
+                              field="queries.pool", found=q.pool,
+                              expected=f">= {need} (per_round · max(diversity, 1))")
+        if q.diversity and q.pool_size() < need:
+            raise ConfigError("the default pool (10 · per_round) is too small for this diversity", file=file,
+                              field="queries.pool", found=q.pool_size(), expected=f">= {need}")
+        learned = [m for m in self.methods if m in LEARNED_METHODS]
+        if q.selector and q.selector not in learned:
+            raise ConfigError("the selector must be a learned method of this run", file=file, field="queries.selector",
+                              found=repr(q.selector), expected=learned or "a learned method in methods")
+        if not learned:
+            raise ConfigError("query rounds need a learned reward model", file=file, field="methods",
+                              found=self.methods, expected=f"one of {list(LEARNED_METHODS)}")
+        selector = self.selector()
+        if q.sampler in WEIGHT_SAMPLERS and selector != "pt":
+            raise ConfigError(f"sampler {q.sampler!r} reads PT's importance weights; {selector} has none",
+                              file=file, field="queries.selector", found=selector,
+                              expected="'pt' (and 'pt' in methods), or sampler disagreement / entropy / uniform")
+        members = q.members or len(self.seeds)
+        if q.sampler == "disagreement" and members < 2:
+            raise ConfigError("disagreement needs an ensemble of at least two reward models", file=file,
+                              field="queries.members",
+                              found=members if q.members else f"{members} (the run's seeds)",
+                              expected=">= 2")
+
+    def selector(self) -> str:
+        """The method whose reward models score each round's candidate pool."""
+        learned = [m for m in self.methods if m in LEARNED_METHODS]
+        return self.queries.selector or ("pt" if "pt" in learned else (learned[0] if learned else ""))
+
+    def member_seeds(self) -> list[int]:
+        """Seeds of the models that score a round's pool: 0..members-1, or the run's seeds."""
+        return list(range(self.queries.members)) if self.queries.members else list(self.seeds)
 
     def resolve_path(self, p: str) -> Path:
         path = Path(os.path.expanduser(p))

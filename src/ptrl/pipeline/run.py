@@ -28,6 +28,7 @@ from ptrl.layout import DatasetRef, RunLayout
 from ptrl.pipeline.cache import StageRecord, Stages, now
 from ptrl.pipeline.config import PipelineConfig
 from ptrl.pipeline.executors import Executor, LocalExecutor, Outcome, RayExecutor, Task
+from ptrl.pipeline.rounds import rounds_teacher_stage
 from ptrl.pipeline.stages import dataset_stage, queries_stage, teacher_stage
 from ptrl.pipeline.tasks import chain_task, dataset_loader, iql_task, tail_task
 
@@ -75,7 +76,10 @@ def run_pipeline(config: PipelineConfig, run_dir: str | Path, *, log: Callable[[
     ref, dataset_info = dataset_stage(config, stages)
     dataset = dataset_loader(ref)
     queries_done = queries_stage(config, stages, ref, dataset)
-    teacher_done = teacher_stage(config, stages, queries_done, dataset)
+    if config.queries.rounds > 1:  # query → label → retrain rounds end in the same `teacher` stage
+        teacher_done = rounds_teacher_stage(config, stages, ref, queries_done, dataset)
+    else:
+        teacher_done = teacher_stage(config, stages, queries_done, dataset)
     fingerprints = {"dataset": ref.fingerprint, "dataset_path": ref.path, "dataset_summary": dataset_info,
                     "queries_key": queries_done["key"], "teacher_key": teacher_done["key"]}
     write_json_atomic(RunLayout(run_dir).manifest, _run_manifest(config, fingerprints))

@@ -19,11 +19,18 @@ import torch
 
 from ptrl.analysis.segments import score_segments
 from ptrl.checkpoint import load_reward_model
-from ptrl.collect import LocomotionCollectConfig, ManipulationCollectConfig, MazeCollectConfig, collect
+from ptrl.collect import (
+    AntMazeCollectConfig,
+    LocomotionCollectConfig,
+    ManipulationCollectConfig,
+    MazeCollectConfig,
+    collect,
+)
 from ptrl.data.preferences import SKIP, PreferenceSet
 from ptrl.data.queries import QuerySet, sample_queries
 from ptrl.envs.registry import get_task
 from ptrl.errors import ConfigError, DataError
+from ptrl.label.teacher import make_app_teacher
 from ptrl.layout import DatasetRef, RunLayout
 from ptrl.pipeline.cache import Stages
 from ptrl.pipeline.config import CollectSpec, IQLStageConfig, PipelineConfig, RelabelConfig
@@ -84,7 +91,7 @@ def _collect(spec: CollectSpec, folder: Path) -> Path:
             cfg = ManipulationCollectConfig(task=spec.task, kind=spec.kind, seed=spec.seed, **spec.options)
             size = cfg.demos
         else:
-            cls = LocomotionCollectConfig if domain == "locomotion" else MazeCollectConfig
+            cls = {"locomotion": LocomotionCollectConfig, "antmaze": AntMazeCollectConfig}.get(domain, MazeCollectConfig)
             cfg = cls(task=spec.task, kind=spec.kind, steps=spec.steps, seed=spec.seed, **spec.options)
             size = spec.steps
     except TypeError as exc:
@@ -99,7 +106,7 @@ def queries_stage(config: PipelineConfig, stages: Stages, ref: DatasetRef,
                    dataset: Callable[[], Any]) -> dict[str, Any]:
     """Training and held-out queries, one set for all seeds (the paper labels one set once)."""
     q = config.queries
-    inputs = {"dataset": ref.fingerprint, **dataclasses.asdict(q), "preferences": _prefs_input(config)}
+    inputs = {"dataset": ref.fingerprint, **q.key_inputs(), "preferences": _prefs_input(config)}
 
     def run(folder: Path, resume: bool) -> dict[str, Any]:
         ds = dataset()
@@ -112,11 +119,14 @@ def queries_stage(config: PipelineConfig, stages: Stages, ref: DatasetRef,
                      {"from": str(prefs_path(config))}).save(folder / "heldout.npz")
             return {"train": len(train), "heldout": len(heldout), "segment_length": train.segment_length}
         rng = np.random.default_rng(q.seed)
-        train = sample_queries(ds, q.num_queries, q.segment_length, rng=rng)
+        first = q.round_sizes()[0]  # with rounds: round 1's uniform queries; later rounds add theirs
+        train = sample_queries(ds, first, q.segment_length, rng=rng)
         train.save(folder / "train.npz")
         if q.heldout:
-            sample_queries(ds, q.heldout, q.segment_length, rng=rng).save(folder / "heldout.npz")
-        return {"train": q.num_queries, "heldout": q.heldout, "segment_length": q.segment_length}
+            # with rounds, the held-out set has its own stream: the same set whatever the round sizes
+            held_rng = rng if q.rounds <= 1 else np.random.default_rng([q.seed, 0])
+            sample_queries(ds, q.heldout, q.segment_length, rng=held_rng).save(folder / "heldout.npz")
+        return {"train": first, "heldout": q.heldout, "segment_length": q.segment_length}
 
     return stages.run("queries", inputs, run)
 
@@ -152,7 +162,7 @@ def teacher_stage(config: PipelineConfig, stages: Stages, queries_done: Mapping[
                    dataset: Callable[[], Any]) -> dict[str, Any]:
     """Label the training and held-out queries (or take the labels of a given PreferenceSet)."""
     t = config.teacher
-    inputs = {"queries": queries_done["key"], **dataclasses.asdict(t), "preferences": _prefs_input(config)}
+    inputs = {"queries": queries_done["key"], **teacher_key_inputs(config), "preferences": _prefs_input(config)}
     layout = RunLayout(stages.run_dir)
 
     def run(folder: Path, resume: bool) -> dict[str, Any]:
@@ -162,21 +172,57 @@ def teacher_stage(config: PipelineConfig, stages: Stages, queries_done: Mapping[
                                                 config.queries.seed)
             teacher_spec = train.teacher
         else:
-            teacher = make_teacher(t.spec)
+            teacher = make_stage_teacher(config, stages.run_dir)
             teacher_spec = teacher.spec
             rng = np.random.default_rng(t.seed)
-            train = teacher.label(ds, QuerySet.load(layout.queries("train"), dataset=ds), rng)
-            heldout = None
-            if layout.queries("heldout").exists():
-                heldout = teacher.label(ds, QuerySet.load(layout.queries("heldout"), dataset=ds), rng)
-        train.save(folder / "train.npz")
-        info = {"teacher": teacher_spec, "train": _label_counts(train.labels)}
-        if heldout is not None:
-            heldout.save(folder / "heldout.npz")
-            info["heldout"] = _label_counts(heldout.labels)
-        return info
+            project = f"{config.name}-train" if t.spec == "app" else ""  # the app's project; scripted: none
+            train, heldout = label_split(teacher, ds, layout.queries("train"), layout.queries("heldout"), rng, project)
+        return save_labels(folder, teacher_spec, train, heldout)
 
     return stages.run("teacher", inputs, run)
+
+
+def teacher_key_inputs(config: PipelineConfig) -> dict[str, Any]:
+    """The teacher table in a stage key; the app's serving options change no scripted label."""
+    return {k: v for k, v in dataclasses.asdict(config.teacher).items() if k != "app"}
+
+
+def make_stage_teacher(config: PipelineConfig, run_dir: Path) -> Any:
+    """The scripted teacher of `teacher.spec`, or with spec "app" people in the labelling app
+    (`ptrl.label.teacher.make_app_teacher`: labels in RUN_DIR/labels.db, options from [teacher.app])."""
+    if config.teacher.spec != "app":
+        return make_teacher(config.teacher.spec)
+    options = dict(config.teacher.app)
+    try:
+        return make_app_teacher(run_dir, config.task, project_prefix=config.name, **options)
+    except TypeError as exc:
+        raise ConfigError(f"unknown labelling-app option ({exc})", field="teacher.app", found=sorted(options),
+                          expected="AppTeacher fields: serve, host, port, k, timeout_s, poll_s, videos, db") from None
+
+
+def label_split(teacher: Any, ds: Any, train_path: Path, heldout_path: Path, rng: np.random.Generator,
+                project: str) -> tuple[PreferenceSet, PreferenceSet | None]:
+    """The teacher's labels of a training query file and (when it exists) a held-out one. `project`
+    names the app's project of the training queries (held-out: + "-heldout"); "" keeps the default."""
+    def load(path: Path, name: str) -> QuerySet:
+        q = QuerySet.load(path, dataset=ds)
+        return dataclasses.replace(q, metadata={**dict(q.metadata), "project": name}) if name else q
+
+    train = teacher.label(ds, load(train_path, project), rng)
+    heldout = None
+    if heldout_path.exists():
+        heldout = teacher.label(ds, load(heldout_path, f"{project}-heldout" if project else ""), rng)
+    return train, heldout
+
+
+def save_labels(folder: Path, teacher_spec: str, train: PreferenceSet, heldout: PreferenceSet | None) -> dict[str, Any]:
+    """train.npz (and heldout.npz) in a teacher stage's folder; the info its done.json keeps."""
+    train.save(folder / "train.npz")
+    info: dict[str, Any] = {"teacher": teacher_spec, "train": _label_counts(train.labels)}
+    if heldout is not None:
+        heldout.save(folder / "heldout.npz")
+        info["heldout"] = _label_counts(heldout.labels)
+    return info
 
 
 def _label_counts(labels: np.ndarray) -> dict[str, int]:
@@ -200,16 +246,21 @@ def reward_overrides(config: PipelineConfig, method: str) -> tuple[dict[str, Any
 
 
 def reward_stage(config: PipelineConfig, stages: Stages, method: str, seed: int, teacher_key: str,
-                  dataset: Callable[[], Any], progress: bool = False) -> dict[str, Any]:
-    """Train one reward model (PT / MR / NMR) on the teacher's labels; score the held-out queries."""
+                  dataset: Callable[[], Any], progress: bool = False, *, name: str | None = None,
+                  labels: tuple[Path, Path] | None = None) -> dict[str, Any]:
+    """Train one reward model (PT / MR / NMR) on the teacher's labels; score the held-out queries.
+
+    `name` and `labels` (train, held-out PreferenceSet files) default to the chain's stage and the
+    teacher stage's files; a query round (`ptrl.pipeline.rounds`) trains on its labels so far."""
     model_over, train_over = reward_overrides(config, method)
     inputs = {"teacher": teacher_key, "method": method, "seed": seed, "preset": config.reward.preset,
               "model": model_over, "train": train_over}
     layout = RunLayout(stages.run_dir)
+    train_file, heldout_file = labels or (layout.labels("train"), layout.labels("heldout"))
 
     def run(folder: Path, resume: bool) -> dict[str, Any]:
         ds = dataset()
-        prefs = PreferenceSet.load(layout.labels("train"), dataset=ds)
+        prefs = PreferenceSet.load(train_file, dataset=ds)
         model, train_config = _build_reward_model(config.reward.preset, method, ds, seed, model_over, train_over)
         if "progress" not in train_over:  # not part of the key: it changes nothing the stage produces
             train_config = train_config.replace(progress=progress)
@@ -222,20 +273,20 @@ def reward_stage(config: PipelineConfig, stages: Stages, method: str, seed: int,
                                 "train_seconds": round(result.wall_time_s, 2),
                                 "best_metrics": _plain(result.best_metrics),
                                 "final_metrics": _plain(result.final_metrics)}
-        if layout.labels("heldout").exists():
-            held = PreferenceSet.load(layout.labels("heldout"), dataset=ds)
+        if heldout_file.exists():
+            held = PreferenceSet.load(heldout_file, dataset=ds)
             best = load_reward_model(result.best_checkpoint)
             clip = train_config.clip_actions
             s0 = score_segments(best, ds, held.starts_0, held.segment_length, clip_actions=clip).score
             s1 = score_segments(best, ds, held.starts_1, held.segment_length, clip_actions=clip).score
-            np.savez(layout.heldout_scores(method, seed), score_0=s0, score_1=s1, labels=held.labels)
+            np.savez(folder / "heldout_scores.npz", score_0=s0, score_1=s1, labels=held.labels)
             m = preference_metrics(s0, s1, held.labels)
             info.update(heldout_accuracy=m["accuracy"], heldout_loss=m["loss"], heldout_ece=m["ece"],
                         heldout_n=m["n_nontie"], heldout_tie_share=m["tie_share"],
                         heldout_loss_nontie=m["loss_nontie"])
         return info
 
-    return stages.run(layout.stage_name("reward", method, seed), inputs, run)
+    return stages.run(name or layout.stage_name("reward", method, seed), inputs, run)
 
 
 def _plain(d: Mapping[str, Any]) -> dict[str, Any]:

@@ -10,7 +10,12 @@ from ptrl.data.episodes import EpisodeDataset
 from ptrl.data.queries import QuerySet
 from ptrl.errors import ConfigError
 from ptrl.rl.pebble.config import SAMPLERS
+from ptrl.training.active import disagreement_scores, entropy_scores, preference_probs, top_indices
 from ptrl.training.ensemble import RewardEnsemble
+
+# The scores are shared with the offline pipeline's query rounds (`ptrl.training.active`); kept importable here.
+__all__ = ["disagreement_scores", "entropy_scores", "preference_probs", "sample_pairs", "select_queries",
+           "top_indices", "valid_starts"]
 
 
 def valid_starts(dataset: EpisodeDataset, segment_length: int, min_row: int = 0) -> np.ndarray:
@@ -28,28 +33,6 @@ def sample_pairs(dataset: EpisodeDataset, num: int, segment_length: int, rng: np
         raise ConfigError("no segment of this length fits in the replay buffer", field="segment_length",
                           found=segment_length, expected=f"episodes longer than H from row {min_row} on")
     return ok[rng.integers(0, ok.size, num)], ok[rng.integers(0, ok.size, num)]
-
-
-def preference_probs(score_0: np.ndarray, score_1: np.ndarray) -> np.ndarray:
-    """P(σ¹ ≻ σ⁰) = sigmoid(ℓ¹ − ℓ⁰), elementwise over (E, P) member scores."""
-    return 1.0 / (1.0 + np.exp(-(np.asarray(score_1, np.float64) - np.asarray(score_0, np.float64))))
-
-
-def disagreement_scores(probs: np.ndarray) -> np.ndarray:
-    """(P,) std over the ensemble (axis 0) of each pair's preference probability (B-Pref disagreement)."""
-    return np.asarray(probs, np.float64).std(axis=0)
-
-
-def entropy_scores(probs: np.ndarray) -> np.ndarray:
-    """(P,) binary entropy of the ensemble-mean preference probability. (B-Pref's code averages the
-    members' entropies instead; the entropy of the mean also counts disagreement as uncertainty.)"""
-    p = np.clip(np.asarray(probs, np.float64).mean(axis=0), 1e-12, 1 - 1e-12)
-    return -(p * np.log(p) + (1 - p) * np.log(1 - p))
-
-
-def top_indices(scores: np.ndarray, num: int) -> np.ndarray:
-    """Indices of the `num` highest scores, highest first (ties: the earlier candidate)."""
-    return np.argsort(-np.asarray(scores), kind="stable")[:num]
 
 
 def select_queries(sampler: str, ensemble: RewardEnsemble | None, dataset: EpisodeDataset, num: int,
