@@ -228,3 +228,23 @@ def test_controller_round_trip(tmp_path):
         AntController.load(tmp_path / "bad.safetensors")
     with pytest.raises(CheckpointError):
         AntController.load(tmp_path / "missing.safetensors")
+
+
+def test_the_committed_controller_loads_and_walks_towards_a_goal():
+    """controllers/ant/ is the snapshot docs/tasks.md describes: it loads and, from the initial pose,
+    moves the torso towards a goal 2 m ahead within 200 steps."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "controllers" / "ant" / "controller.safetensors"
+    ctrl = AntController.load(path)
+    env = gym.make("Ant-v5")
+    env.reset(seed=0)
+    data = env.unwrapped.data
+    start = data.qpos[:2].copy()
+    goal = start + np.array([2.0, 0.0])
+    for _ in range(200):
+        a = ctrl.act(data.qpos.copy(), data.qvel.copy(), goal)
+        assert a.shape == (8,) and np.all(np.abs(a) <= 1.0)
+        env.step(a)
+    assert np.linalg.norm(data.qpos[:2] - goal) < np.linalg.norm(start - goal) - 0.5
+    env.close()
