@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_pipeline_run import tiny_dataset as run_tiny_dataset  # noqa: I001  (tests/pipeline is on sys.path)
 
-from ptrl.data import EpisodeDataset, PreferenceSet, save_npz
+from ptrl.data import PreferenceSet
 from ptrl.errors import ConfigError
 from ptrl.pipeline import config_from_dict, run_pipeline
 from ptrl.pipeline import rounds as rounds_module
@@ -32,16 +33,8 @@ KEYS_BEFORE_ROUNDS = {  # "dataset" is left out: its key holds the file's path a
 
 
 def tiny_dataset(path: Path) -> Path:
-    """1,600 transitions with Hopper's sizes (11 / 3), 16 episodes of 100 steps, a learnable reward."""
-    rng = np.random.default_rng(0)
-    n, ep = 1600, 100
-    obs = rng.normal(size=(n, 11)).astype(np.float32)
-    act = rng.uniform(-1, 1, size=(n, 3)).astype(np.float32)
-    rew = (obs[:, 0] + 0.5 * act[:, 0] + 0.1 * np.repeat(np.arange(n // ep), ep)).astype(np.float32)
-    timeouts = np.zeros(n, dtype=bool)
-    timeouts[ep - 1::ep] = True
-    return save_npz(EpisodeDataset.from_arrays(obs, act, rew, np.zeros(n, dtype=bool), timeouts=timeouts,
-                                               source="tiny"), path)
+    """1,600 rows of test_pipeline_run's tiny dataset (16 episodes), the size the recorded keys above were made with."""
+    return run_tiny_dataset(path, n=1600)
 
 
 def config(data: Path, **queries) -> dict:

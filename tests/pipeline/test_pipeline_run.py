@@ -15,11 +15,11 @@ STAGES_PER_CHAIN = {"pt": ("reward", "relabel", "iql", "evaluate"), "mr": ("rewa
                     "task-reward": ("relabel", "iql", "evaluate")}
 
 
-def tiny_dataset(path: Path) -> Path:
-    """2,000 transitions with Hopper's dimensions (11 / 3), 20 episodes of 100 steps, rewards that
-    depend on the observation (so teachers and reward models have something to learn)."""
+def tiny_dataset(path: Path, n: int = 2000) -> Path:
+    """n transitions with Hopper's dimensions (11 / 3), episodes of 100 steps, rewards that depend
+    on the observation (so teachers and reward models have something to learn)."""
     rng = np.random.default_rng(0)
-    n, ep = 2000, 100
+    ep = 100
     obs = rng.normal(size=(n, 11)).astype(np.float32)
     act = rng.uniform(-1, 1, size=(n, 3)).astype(np.float32)
     rew = (obs[:, 0] + 0.5 * act[:, 0] + 0.1 * np.repeat(np.arange(n // ep), ep)).astype(np.float32)
