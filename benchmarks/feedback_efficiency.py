@@ -1,13 +1,16 @@
 """Feedback efficiency of the offline query samplers: held-out preference accuracy against labels.
 
-Each (sampler, seed) is the pipeline's query rounds (`ptrl.pipeline.rounds`) on one dataset with the
-scripted oracle: round 1 asks `--per-round` uniform queries, each later round `--per-round` more chosen
+Each (sampler, seed) is the pipeline's query rounds (`ptrl.pipeline.rounds`) on one dataset with a
+scripted teacher (`--teacher`, the oracle by default): round 1 asks `--per-round` uniform queries, each later round `--per-round` more chosen
 by the sampler from a uniform pool of 10 · per_round, scored by the previous round's PT ensemble
 (`--members` models). Every round's models are scored on the same held-out queries, so one run gives
 the whole curve; the last point is the models trained on every label. No IQL (reward models only).
 
     OMP_NUM_THREADS=1 nice -n 10 python benchmarks/feedback_efficiency.py --out /tmp/feedback \\
-        --dataset ../shared/datasets/hopper-v5-sac-medium-replay.hdf5 --seeds 0 1 --workers 2
+        --dataset $DATA/hopper-v5-sac-medium-replay.hdf5 --seeds 0 1 --workers 2
+
+($DATA: the folder of the shipped datasets, as in the README; `--task walker2d --teacher walker2d-human`
+for the other task and the human-like teacher.)
 
 Stages are cached like any pipeline run, so a killed study resumes; the table goes to OUT/table.md.
 """
@@ -29,12 +32,12 @@ SAMPLERS = ("uniform", "disagreement", "entropy", "importance", "importance-cut"
 def study_config(args: argparse.Namespace, sampler: str, seed: int) -> dict[str, Any]:
     train = {"max_steps": args.steps, "eval_every": 10, "progress": False}
     return {
-        "name": f"feedback-{sampler}-seed{seed}", "task": "hopper", "methods": ["pt"], "seeds": [0],
+        "name": f"feedback-{sampler}-seed{seed}", "task": args.task, "methods": ["pt"], "seeds": [0],
         "dataset": {"path": str(Path(args.dataset).resolve())},
         "queries": {"num_queries": args.per_round * args.rounds, "segment_length": args.segment_length,
                     "heldout": args.heldout, "seed": seed, "sampler": sampler, "rounds": args.rounds,
                     "per_round": args.per_round, "members": args.members, "diversity": args.diversity},
-        "teacher": {"spec": "oracle", "seed": seed},
+        "teacher": {"spec": args.teacher, "seed": seed},
         "reward": {"preset": "cpu", "pt": {"model": {"embed_dim": args.embed_dim, "pref_attn_dim": args.embed_dim,
                                                      "max_timestep": max(1000, args.segment_length)},
                                            "train": train}},
@@ -86,6 +89,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--dataset", default=str(Path(__file__).resolve().parents[2] / "shared/datasets/"
                                             "hopper-v5-sac-medium-replay.hdf5"))
+    p.add_argument("--task", default="hopper", help="ptrl task of the dataset (hopper, walker2d, ...)")
+    p.add_argument("--teacher", default="oracle", help="teacher spec, e.g. oracle or walker2d-human")
     p.add_argument("--samplers", nargs="+", default=list(SAMPLERS), choices=SAMPLERS)
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
     p.add_argument("--rounds", type=int, default=4)
