@@ -7,6 +7,7 @@ import pytest
 from ptrl.data import robomimic
 from ptrl.envs.make import make_env, mujoco_state, set_mujoco_state
 from ptrl.envs.robosuite import ROBOMIMIC_OBS_KEYS, robomimic_obs
+from ptrl.errors import ConfigError
 
 
 @pytest.fixture(scope="module")
@@ -23,6 +24,8 @@ def test_observation_is_robomimics_keys_in_order(lift):
     np.testing.assert_array_equal(obs[:10], raw["object-state"])
     np.testing.assert_array_equal(obs[-4:], np.r_[raw["robot0_gripper_qpos"], raw["robot0_gripper_qvel"]])
     assert robomimic_obs(raw).shape == (49,) and ROBOMIMIC_OBS_KEYS == robomimic.ROBOMIMIC_OBS_KEYS
+    with pytest.raises(ConfigError, match="without a renderer"):
+        lift.unwrapped.render()
     assert lift.action_space.shape == (7,) and lift.spec.max_episode_steps == 500
 
 

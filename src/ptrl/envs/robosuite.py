@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 
 import ptrl.envs.gl  # noqa: F401  (MUJOCO_GL / PYOPENGL_PLATFORM before robosuite picks its own)
+from ptrl.errors import ConfigError
 
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 MODEL_SEED = 0  # the seed of robosuite's model-time draws (object sizes)
@@ -94,6 +95,9 @@ class RobosuiteEnv(gym.Env):
 
     def render(self) -> np.ndarray:
         """(len(cameras)·height, width, 3) uint8: the cameras stacked top to bottom."""
+        if self.render_mode is None:
+            raise ConfigError("this environment was made without a renderer", field="render_mode", found=None,
+                              expected="make_env(task, render=True)")
         return render_cameras(self._env.sim, self.cameras, self.width, self.height)
 
     def close(self) -> None:
