@@ -32,8 +32,7 @@ from ptrl.collect.manipulation import (
 )
 from ptrl.collect.maze import MAZE_KINDS, PLAY_CELLS, GridPlanner, MazeCollectConfig, collect_maze
 from ptrl.collect.writer import write_d4rl_hdf5, write_dataset
-from ptrl.data.robomimic import TASK_OF_ENV, load_robomimic_hdf5, write_robomimic_hdf5
-from ptrl.envs.make import make_env
+from ptrl.data.robomimic import MODEL_DIMS, TASK_OF_ENV, load_robomimic_hdf5, write_robomimic_hdf5
 from ptrl.envs.registry import get_task
 from ptrl.errors import CheckpointError, ConfigError
 from ptrl.rl.buffer import ReplayBuffer
@@ -102,24 +101,15 @@ def _collect_robomimic(config: ManipulationCollectConfig, out: Path, work: Path,
         if config.kind == "mh":
             masks.setdefault(name, []).append(i)
             masks.setdefault(name.split("_")[0], []).append(i)  # better / okay / worse
-    first = get_env_dims(config.task)
+    nq, nv = MODEL_DIMS[env_name]  # robomimic states are (time, qpos, qvel); tests/envs checks these
     meta = {"task": config.task, "kind": config.kind, "generator": "ptrl collect", "collect": json.loads(json_config(config)),
-            "attempts": info["attempts"], "operators": info["operators"], **first}
+            "attempts": info["attempts"], "operators": info["operators"], "nq": nq, "nv": nv}
     write_robomimic_hdf5(demos, out, env_args=env_args, masks=masks, meta=meta)
     if not keep_work:
         shutil.rmtree(work, ignore_errors=True)
     summary = load_robomimic_hdf5(out).summary()
     summary.pop("metadata", None)
     return {"out": str(out), "attempts": int(sum(info["attempts"])), **summary}
-
-
-def get_env_dims(task: str) -> dict[str, int]:
-    """nq / nv of the task's model: robomimic states are (time, qpos, qvel) flattened."""
-    env = make_env(task)
-    m = env.unwrapped.model
-    dims = {"nq": int(m.nq), "nv": int(m.nv)}
-    env.close()
-    return dims
 
 
 def export_run(run_dir: str | Path, out: str | Path, kind: str = "medium-replay") -> dict[str, Any]:

@@ -98,15 +98,16 @@ def load_robomimic_hdf5(path: str | Path, flatten: str = "none", *,
                             found=st.shape[1], expected=f"1 + nq + nv = {1 + nq + nv}")
         qpos, qvel = st[:, 1:1 + nq], st[:, 1 + nq:]
     env_name = env_args.get("env_name", "")
+    actions = np.concatenate(cols["actions"]).astype(np.float32)
+    osc = actions.shape[1] == 7  # robosuite's OSC pose + gripper action is normalised to [-1, 1]
     return EpisodeDataset(
         observations=np.concatenate(cols["obs"]).astype(np.float32),
-        actions=np.concatenate(cols["actions"]).astype(np.float32),
+        actions=actions,
         rewards=np.concatenate(cols["rewards"]).astype(np.float32),
         terminals=np.concatenate(cols["dones"]), timeouts=np.concatenate(timeouts),
         episode_starts=np.asarray(starts, np.int64),
         next_observations=np.concatenate(cols["next_obs"]).astype(np.float32), qpos=qpos, qvel=qvel,
-        action_low=-np.ones(7, np.float32) if np.concatenate(cols["actions"]).shape[1] == 7 else None,
-        action_high=np.ones(7, np.float32) if np.concatenate(cols["actions"]).shape[1] == 7 else None,
+        action_low=-np.ones(7, np.float32) if osc else None, action_high=np.ones(7, np.float32) if osc else None,
         metadata={"format": "robomimic-hdf5", "flatten": flatten, "env_args": env_args, "obs_keys": list(keys),
                   "task": TASK_OF_ENV.get(env_name, ptrl_meta.get("task")), "demos": len(starts), **ptrl_meta},
         source=str(path))
