@@ -31,12 +31,14 @@ SAMPLERS = ("uniform", "disagreement", "entropy", "importance", "importance-cut"
 
 def study_config(args: argparse.Namespace, sampler: str, seed: int) -> dict[str, Any]:
     train = {"max_steps": args.steps, "eval_every": 10, "progress": False}
+    sizes = args.sizes or [args.per_round] * args.rounds
+    per_round: int | list[int] = sizes[1:] if len(set(sizes)) > 1 else sizes[0]
     return {
         "name": f"feedback-{sampler}-seed{seed}", "task": args.task, "methods": ["pt"], "seeds": [0],
         "dataset": {"path": str(Path(args.dataset).resolve())},
-        "queries": {"num_queries": args.per_round * args.rounds, "segment_length": args.segment_length,
-                    "heldout": args.heldout, "seed": seed, "sampler": sampler, "rounds": args.rounds,
-                    "per_round": args.per_round, "members": args.members, "diversity": args.diversity},
+        "queries": {"num_queries": sum(sizes), "segment_length": args.segment_length,
+                    "heldout": args.heldout, "seed": seed, "sampler": sampler, "rounds": len(sizes),
+                    "per_round": per_round, "members": args.members, "diversity": args.diversity},
         "teacher": {"spec": args.teacher, "seed": seed},
         "reward": {"preset": "cpu", "pt": {"model": {"embed_dim": args.embed_dim, "pref_attn_dim": args.embed_dim,
                                                      "max_timestep": max(1000, args.segment_length)},
@@ -95,6 +97,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
     p.add_argument("--rounds", type=int, default=4)
     p.add_argument("--per-round", type=int, default=50)
+    p.add_argument("--sizes", nargs="+", type=int, default=None,
+                   help="each round's size instead of --rounds × --per-round, e.g. 50 50 100 300 (50/100/200/500 labels)")
     p.add_argument("--segment-length", type=int, default=50)
     p.add_argument("--heldout", type=int, default=300)
     p.add_argument("--members", type=int, default=3)

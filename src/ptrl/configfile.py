@@ -92,7 +92,16 @@ def coerce(tp: Any, value: Any, key: str, file: str | Path | None = None) -> Any
         if value is None and type(None) in args:
             return None
         inner = [a for a in args if a is not type(None)]
-        return coerce(inner[0], value, key, file)
+        if len(inner) == 1:
+            return coerce(inner[0], value, key, file)
+        for member in inner:  # X | Y: the first member the value fits (int | list[int] takes 3 and [3])
+            try:
+                return coerce(member, value, key, file)
+            except ConfigError:
+                pass
+        raise ConfigError("wrong type", file=file, field=key, found=repr(value),
+                          expected=" or ".join(str(m).replace("typing.", "") if typing.get_origin(m) else m.__name__
+                                               for m in inner))
     if dataclasses.is_dataclass(tp):
         return build_dataclass(tp, value, key + ".", file)
     if origin is list:

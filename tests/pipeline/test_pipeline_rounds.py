@@ -133,6 +133,28 @@ def test_killed_mid_round_resumes_to_the_same_files(data, tmp_path, monkeypatch)
                           np.load(tmp_path / "killed/relabel/pt/seed0/rewards.npy"))
 
 
+def test_a_growing_schedule_sizes_each_round_and_its_pool(data, tmp_path):
+    """per_round = [2, 6]: rounds of 12, 2 and 6 labels; each round's default pool is 10 × its size."""
+    cfg = config(data, rounds=3, per_round=[2, 6], sampler="entropy", members=1)
+    assert config_from_dict(cfg).validate().queries.round_sizes() == [12, 2, 6]
+    result = run(cfg, tmp_path / "run")
+    assert not result.failures
+    labelled = [json.loads((tmp_path / f"run/rounds/{r}/teacher/done.json").read_text())["info"]["labelled"]
+                for r in (1, 2, 3)]
+    assert labelled == [12, 14, 20]
+    pools = [json.loads((tmp_path / f"run/rounds/{r}/queries/done.json").read_text())["info"]["pool"] for r in (2, 3)]
+    assert pools == [20, 60]
+
+
+@pytest.mark.parametrize("per_round, expected", [([4], "2 sizes (rounds = 3)"), ([4, 0], "sizes >= 1"),
+                                                  ("many", "int or list[int]")])
+def test_a_bad_schedule_names_the_key(data, per_round, expected):
+    with pytest.raises(ConfigError) as err:
+        config_from_dict(config(data, rounds=3, per_round=per_round)).validate()
+    assert err.value.field == "queries.per_round"
+    assert expected in str(err.value)
+
+
 def test_defaults_keep_the_stage_keys_of_before(data, tmp_path):
     result = run(config(data), tmp_path / "run")
     assert not list((tmp_path / "run").glob("rounds"))
@@ -152,6 +174,7 @@ def test_defaults_keep_the_stage_keys_of_before(data, tmp_path):
     ({"rounds": 2, "sampler": "importance", "selector": "mr"}, ["pt", "mr"], "queries.selector"),
     ({"rounds": 2, "sampler": "disagreement"}, ["pt"], "queries.members"),  # one seed: no ensemble
     ({"rounds": 5, "per_round": 5}, ["pt"], "queries.per_round"),  # 4 × 5 leaves round 1 nothing
+    ({"rounds": 3, "per_round": [10, 10]}, ["pt"], "queries.per_round"),  # likewise as a schedule
     ({"rounds": 2, "per_round": 5, "pool": 3}, ["pt"], "queries.pool"),
     ({"rounds": 2, "sampler": "best"}, ["pt"], "queries.sampler"),
     ({"rounds": 2}, ["task-reward"], "methods"),

@@ -64,8 +64,10 @@ class QueriesConfig:
     # is the paper's one uniform draw and leaves every stage key as it was before these keys existed.
     sampler: str = "uniform"  # rounds 2..R: uniform | disagreement | entropy | importance | importance-cut
     rounds: int = 1  # query → label → retrain rounds; round 1 is uniform
-    per_round: int = 0  # queries added by each round after the first; 0: num_queries split evenly
-    pool: int = 0  # candidate pairs scored per round; 0: 10 · per_round (B-Pref's default)
+    # queries added by each round after the first; 0: num_queries split evenly; a list: one size per
+    # round 2..R (a growing schedule such as [50, 100, 300]), round 1 takes the rest of num_queries
+    per_round: int | list[int] = 0
+    pool: int = 0  # candidate pairs scored per round; 0: 10 · that round's size (B-Pref's default)
     diversity: int = 0  # > 0: k-center among the top diversity · per_round (B-Pref's kcenter_*); 0: off
     members: int = 0  # reward models (seeds 0..members-1) scoring the pool; 0: the run's seeds
     selector: str = ""  # whose models score the pool: "" = pt if listed, else the first learned method
@@ -74,11 +76,14 @@ class QueriesConfig:
         """Queries labelled in each round; they add up to num_queries (round 1 takes the remainder)."""
         if self.rounds <= 1:
             return [self.num_queries]
+        if isinstance(self.per_round, list):
+            return [self.num_queries - sum(self.per_round)] + list(self.per_round)
         per = self.per_round or self.num_queries // self.rounds
         return [self.num_queries - (self.rounds - 1) * per] + [per] * (self.rounds - 1)
 
-    def pool_size(self) -> int:
-        return self.pool or 10 * self.round_sizes()[-1]
+    def pool_size(self, size: int | None = None) -> int:
+        """Candidates scored in a round that keeps `size` pairs (default: the last round's size)."""
+        return self.pool or 10 * (size if size is not None else self.round_sizes()[-1])
 
     def key_inputs(self) -> dict[str, Any]:
         """The queries stage's own key inputs: with one round, exactly the fields it always had."""
@@ -228,7 +233,8 @@ class PipelineConfig:
     def _validate_rounds(self, file: str | Path | None) -> None:
         """The [queries] round keys (docs/pipeline.md, "Query rounds")."""
         q = self.queries
-        for key, value in (("rounds", q.rounds), ("per_round", q.per_round), ("pool", q.pool),
+        schedule = q.per_round if isinstance(q.per_round, list) else [q.per_round]
+        for key, value in (("rounds", q.rounds), ("per_round", min(schedule, default=0)), ("pool", q.pool),
                            ("diversity", q.diversity), ("members", q.members)):
             if value < (1 if key == "rounds" else 0):
                 raise ConfigError("value too small", file=file, field=f"queries.{key}", found=value,
@@ -245,18 +251,25 @@ class PipelineConfig:
             raise ConfigError("query rounds need a teacher to ask; a given PreferenceSet cannot answer new queries",
                               file=file, field="teacher.preferences", found=self.teacher.preferences,
                               expected="'' with queries.rounds >= 2")
+        if isinstance(q.per_round, list) and min(q.per_round, default=1) < 1:
+            raise ConfigError("value too small", file=file, field="queries.per_round", found=q.per_round,
+                              expected="sizes >= 1, one per round after the first")
+        if isinstance(q.per_round, list) and len(q.per_round) != q.rounds - 1:
+            raise ConfigError("a per_round list has one size for each round after the first", file=file,
+                              field="queries.per_round", found=q.per_round,
+                              expected=f"{q.rounds - 1} sizes (rounds = {q.rounds})")
         sizes = q.round_sizes()
         if min(sizes) < 1:
             raise ConfigError("the rounds need more queries than num_queries gives", file=file,
                               field="queries.per_round", found=f"{q.rounds} rounds × {q.per_round or 'even'}",
-                              expected=f"(rounds - 1) · per_round < num_queries = {q.num_queries}")
+                              expected=f"the later rounds' sizes add up to less than num_queries = {q.num_queries}")
         need = max(sizes[1:]) * max(q.diversity, 1)
         if q.pool and q.pool < need:
             raise ConfigError("the candidate pool is smaller than what a round keeps", file=file,
                               field="queries.pool", found=q.pool,
                               expected=f">= {need} (per_round · max(diversity, 1))")
-        if q.diversity and q.pool_size() < need:
-            raise ConfigError("the default pool (10 · per_round) is too small for this diversity", file=file,
+        if q.diversity > 10 and not q.pool:
+            raise ConfigError("the default pool (10 · the round's size) is too small for this diversity", file=file,
                               field="queries.pool", found=q.pool_size(), expected=f">= {need}")
         learned = [m for m in self.methods if m in LEARNED_METHODS]
         if q.selector and q.selector not in learned:

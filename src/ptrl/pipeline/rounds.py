@@ -103,16 +103,17 @@ def _model_summary(models: list[Mapping[str, Any]]) -> dict[str, Any]:
 def _round_queries(config: PipelineConfig, stages: Stages, ref: DatasetRef, r: int, num: int,
                    teacher_done: Mapping[str, Any], models: list[Mapping[str, Any]],
                    dataset: Callable[[], Any]) -> dict[str, Any]:
-    """Round r's queries: `pool` uniform candidates scored by round r−1's models, the best `num` kept."""
+    """Round r's queries: `pool` uniform candidates (10 · num by default) scored by round r−1's models,
+    the best `num` kept."""
     q = config.queries
     method = config.selector()
-    inputs = {"dataset": ref.fingerprint, "round": r, **q.key_inputs(), "num": num, "pool_size": q.pool_size(),
+    inputs = {"dataset": ref.fingerprint, "round": r, **q.key_inputs(), "num": num, "pool_size": q.pool_size(num),
               "previous": teacher_done["key"], "models": [m["key"] for m in models], "selector": method}
     labelled = stages.run_dir / round_name(r - 1, "teacher") / "train.npz"
 
     def run(folder: Path, resume: bool) -> dict[str, Any]:
         ds = dataset()
-        pool = sample_queries(ds, q.pool_size(), q.segment_length, rng=np.random.default_rng([q.seed, r]))
+        pool = sample_queries(ds, q.pool_size(num), q.segment_length, rng=np.random.default_rng([q.seed, r]))
         nets = [_load(stages.run_dir / m["info"]["checkpoint"], config.device) for m in models]
         old = PreferenceSet.load(labelled, dataset=ds)
         sel = select_pairs(q.sampler, nets, ds, pool.starts_0, pool.starts_1, num, q.segment_length,
