@@ -5,6 +5,7 @@ existed, the config refuses what cannot work, and people label round by round th
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +97,19 @@ def test_each_round_adds_its_labels(data, tmp_path):
     assert [h["labelled"] for h in teacher["rounds"]] == [12, 16, 20]
     assert sum(teacher["train"].values()) == 20
     assert (tmp_path / "run/reward/mr/seed0/done.json").exists()
+
+    from ptrl.analysis.report import write_report
+
+    page = write_report(tmp_path / "run", video=False).read_text()
+    section = page[page.index("<section id='rounds'>"):]
+    section = section[:section.index("</section>")]
+    assert "held-out accuracy after each round" in section and "data:image/png;base64," in section
+    cells = re.findall(r"<tr><td>(\d)</td><td>(\d+)</td>", section)
+    assert cells == [("1", "12"), ("2", "16"), ("3", "20")]
+    round2 = json.loads((tmp_path / "run/rounds/2/teacher/done.json").read_text())["info"]["this_round"]
+    assert f"<td>{round2['first']} / {round2['second']} / {round2['equal']}</td>" in section
+    final = json.loads((tmp_path / "run/reward/pt/seed0/done.json").read_text())["info"]["heldout_accuracy"]
+    assert f"<td>{final:.3f}</td></tr></table>" in section  # round 3's accuracy: the chain's model on every label
 
 
 def test_killed_mid_round_resumes_to_the_same_files(data, tmp_path, monkeypatch):

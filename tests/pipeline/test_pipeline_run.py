@@ -158,6 +158,7 @@ def test_report_is_one_page_with_table_and_images(finished):
     assert "stores no MuJoCo state (qpos/qvel)" in page  # the synthetic data cannot be rendered
     assert "Rewards IQL trained on" in page and "<th>mean length</th>" in page
     assert "<th>episode-length check</th>" in page  # every evaluated run is checked against the task-reward one
+    assert "<section id='rounds'>" not in page  # one uniform draw: no query rounds to show
     for row in ("IQL with task reward</b>: IQL for", "PT</b>: IQL for", "MR</b>: IQL for"):  # each row explained
         assert row in page
     assert "<script" not in page and "http://" not in page and "https://" not in page  # self-contained

@@ -3,10 +3,11 @@
 Everything is embedded (PNG figures and MP4 videos as base64), so the page can be mailed or
 archived as one file. Sections: the run (task, dataset, teacher, seeds, versions, stage timings),
 the results table (Table 1 layout), learning curves (IQL evaluation curves; reward-model validation
-loss and accuracy), preference accuracy per model on held-out queries, agreement between the
-teacher, the oracle and each model, and for chosen held-out segments the learned reward r̂_t and
-importance weight w_t over time (Figure 3) with the segment's video, whose coloured rim follows
-w_t (appendix E) when the dataset stores MuJoCo state.
+loss and accuracy), preference accuracy per model on held-out queries (and, for a run with query
+rounds, that accuracy round by round), agreement between the teacher, the oracle and each model,
+and for chosen held-out segments the learned reward r̂_t and importance weight w_t over time
+(Figure 3) with the segment's video, whose coloured rim follows w_t (appendix E) when the dataset
+stores MuJoCo state.
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from ptrl.analysis import plots
 from ptrl.analysis.checks import episode_length_checks, method_notes
 from ptrl.analysis.human_eval import report_section as human_eval_section
 from ptrl.analysis.page import Section, counts, fmt, img, render_page
+from ptrl.analysis.report_rounds import rounds_section
 from ptrl.analysis.report_segments import ChainRecords, models_on_segments
 from ptrl.analysis.tables import METHOD_LABELS, summarize, to_html
 from ptrl.errors import DataError
@@ -54,6 +56,9 @@ def write_report(run_dir: str | Path, out: str | Path | None = None, *, segments
     dataset_length = ((manifest.get("fingerprints") or {}).get("dataset_summary") or {}).get("episode_length", {})
     sections = [_results(runs, config, dataset_length.get("mean")), _overview(run_dir, manifest, runs),
                 _curves(run_dir, runs, config), _accuracy(runs)]
+    rounds = rounds_section(run_dir, runs, config)
+    if rounds is not None:
+        sections.append(rounds)
     log("report: agreement and segment figures")
     sections += models_on_segments(run_dir, manifest, runs, segments, video, rep.get("video_size", 256), log)
     judged = human_eval_section(run_dir)
