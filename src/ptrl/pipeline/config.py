@@ -233,8 +233,8 @@ class PipelineConfig:
     def _validate_rounds(self, file: str | Path | None) -> None:
         """The [queries] round keys (docs/pipeline.md, "Query rounds")."""
         q = self.queries
-        schedule = q.per_round if isinstance(q.per_round, list) else [q.per_round]
-        for key, value in (("rounds", q.rounds), ("per_round", min(schedule, default=0)), ("pool", q.pool),
+        per_round = 0 if isinstance(q.per_round, list) else q.per_round  # a list is checked below
+        for key, value in (("rounds", q.rounds), ("per_round", per_round), ("pool", q.pool),
                            ("diversity", q.diversity), ("members", q.members)):
             if value < (1 if key == "rounds" else 0):
                 raise ConfigError("value too small", file=file, field=f"queries.{key}", found=value,
