@@ -120,7 +120,9 @@ def one_iql(args: argparse.Namespace, who: str, seed: int, labels: int) -> dict[
         r = totals.index(labels) + 1
         stage = "reward/pt/seed0" if r == len(totals) else round_name(r, "reward", "pt", 0)
         done = json.loads((run_dir / stage / "done.json").read_text())
-        reward = {"key": done["key"], "info": {"checkpoint": str(run_dir / done["info"]["checkpoint"])}}
+        # relabel_stage reads info.checkpoint relative to its own run folder; an absolute path points
+        # it at the study run's model (Path("/x") / "/abs" is "/abs"), and the key ties the stage to it
+        reward = {"key": done["key"], "info": {"checkpoint": str((run_dir / done["info"]["checkpoint"]).resolve())}}
     method = "task-reward" if reward is None else "pt"
     relabelled = relabel_stage(config, stages, method, seed, ref, reward, task, dataset)
     agent = iql_stage(config, stages, method, seed, relabelled, task, dataset)
